@@ -1,0 +1,1 @@
+"""calibrate — fit Grigoryan's sand constants to measured peak and quasi-steady forces."""

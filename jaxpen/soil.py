@@ -1,0 +1,469 @@
+"""Grigoryan's model of soft soil (sand), as pure differentiable JAX functions.
+
+Every function broadcasts over arrays of densities / pressures and is differentiable with
+respect to every field of :class:`SandParams`.  Conventions (DESIGN.md §2): SI units,
+pressure ``p > 0`` in compression, deviator components stored along a trailing axis of
+length 4 in the order ``(s_rr, s_zz, s_thth, s_rz)`` with ``s_thth = -(s_rr + s_zz)``.
+
+The pieces (DESIGN.md §3):
+
+* loading curve ``p = f(rho)``: power law ``M eps**n`` (``eps = 1 - rho0/rho``) up to ``rho1``,
+  cubic Bézier junction (C¹ at both ends) up to ``rho4``, Hugoniot
+  ``rho0 A² eps / (1 - B eps)²`` above;
+* unloading / reloading ``p = f2(rho, rho_max)`` — a two-segment line whose modulus falls as
+  the load falls.  **This law is an assumption of this project** (the source paper gives only
+  its constants ``c0, gamma_c, gamma_p``); it lives in one swappable function,
+  :func:`two_segment_unloading`;
+* strength: ``J2 <= F(p) = (2 alpha p + b)² / 3`` with radial return;
+* Jaumann deviator update with the axisymmetric hoop rate.
+
+No ``jax.grad`` is used inside these functions: slopes are closed form, because the soil
+model runs for every material point at every time step.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = [
+    "SandParams",
+    "loading_pressure",
+    "loading_slope",
+    "pressure",
+    "sound_speed",
+    "two_segment_unloading",
+    "yield_limit",
+    "yield_shear_stress",
+    "second_invariant",
+    "radial_return",
+    "deviator_update",
+    "hugoniot_limit_density",
+    "check_density",
+    "bezier_control_points",
+    "HUGONIOT_LIMIT_FRACTION",
+]
+
+#: Past ``eps = HUGONIOT_LIMIT_FRACTION / B`` the Hugoniot ``(1 - B eps)^-2`` is replaced by its
+#: tangent line (a C¹, monotone continuation).  This is the documented limiter used inside jit;
+#: outside jit :func:`check_density` raises instead.
+HUGONIOT_LIMIT_FRACTION = 0.95
+
+_BEZIER_NEWTON_STEPS = 12
+
+
+def _array(x):
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+class SandParams(eqx.Module):
+    """Constants of Grigoryan's sand model (SI units); defaults = the source paper's sand of
+    natural moisture.
+
+    Every field is a JAX array, so a new value never recompiles a jitted solver, and the whole
+    object is a pytree that ``jax.grad`` / ``jax.vmap`` see through.  Construction from
+    concrete numbers validates them and raises ``ValueError`` naming the offending field.
+
+    Attributes:
+        rho0: initial (bulk) density, kg/m³.
+        M: power-law modulus of ``p = M eps**n``, Pa.
+        n: power-law exponent (> 1 for a convex low-pressure curve), dimensionless.
+        A: shock-adiabat intercept of ``D = A + B U``, m/s.
+        B: shock-adiabat slope, dimensionless.
+        rho1: density where the Bézier junction leaves the power law, kg/m³.
+        rho4: density where the Bézier junction joins the Hugoniot, kg/m³.
+        bezier_a: tangent-length parameter at ``rho1`` (the paper's alpha in (2.4)).
+        bezier_b: tangent-length parameter at ``rho4`` (the paper's beta in (2.4)).
+        G: shear modulus, Pa.
+        alpha: tangent of the internal-friction angle in ``F(p)`` (2.5), dimensionless.
+        cohesion: adhesion ``b`` in (2.5), Pa.
+        c0: unloading sound speed at vanishing load, m/s.
+        gamma_c: ratio of the two unloading moduli ``c_u² / c_2²`` (paper's gamma_c).
+        gamma_p: the break of the unloading line sits at ``p_max / gamma_p``.
+        yield_cap: optional cap on the yield shear stress ``sqrt(F)``, Pa (``inf`` = none).
+    """
+
+    rho0: Float[Array, ""] = eqx.field(converter=_array, default=1760.0)
+    M: Float[Array, ""] = eqx.field(converter=_array, default=2.1e9)
+    n: Float[Array, ""] = eqx.field(converter=_array, default=1.8)
+    A: Float[Array, ""] = eqx.field(converter=_array, default=500.0)
+    B: Float[Array, ""] = eqx.field(converter=_array, default=2.4)
+    rho1: Float[Array, ""] = eqx.field(converter=_array, default=1860.0)
+    rho4: Float[Array, ""] = eqx.field(converter=_array, default=2150.0)
+    bezier_a: Float[Array, ""] = eqx.field(converter=_array, default=0.06)
+    bezier_b: Float[Array, ""] = eqx.field(converter=_array, default=0.06)
+    G: Float[Array, ""] = eqx.field(converter=_array, default=150e6)
+    alpha: Float[Array, ""] = eqx.field(converter=_array, default=0.6)
+    cohesion: Float[Array, ""] = eqx.field(converter=_array, default=0.0)
+    c0: Float[Array, ""] = eqx.field(converter=_array, default=350.0)
+    gamma_c: Float[Array, ""] = eqx.field(converter=_array, default=2.0)
+    gamma_p: Float[Array, ""] = eqx.field(converter=_array, default=5.0)
+    yield_cap: Float[Array, ""] = eqx.field(converter=_array, default=float("inf"))
+
+    def __check_init__(self):
+        # Validation only when the values are concrete: inside jit/vmap the fields are tracers
+        # (and equinox rebuilds modules without calling __init__ anyway).
+        leaves = jax.tree_util.tree_leaves(self)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return
+        problems = _validate(self)
+        if problems:
+            raise ValueError("invalid SandParams: " + "; ".join(problems))
+
+    def replace(self, **changes) -> "SandParams":
+        """A copy with some fields changed, e.g. ``params.replace(G=0.0)``."""
+        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        values.update(changes)
+        return SandParams(**values)
+
+
+def _validate(p: SandParams) -> list[str]:
+    """Human-readable list of the physical constraints that ``p`` violates (concrete only)."""
+    v = {k: np.asarray(getattr(p, k)) for k in p.__dataclass_fields__}
+    if any(np.ndim(x) for x in v.values()):
+        return []  # a batch of parameters (for vmap): checked member by member is the caller's job
+    out = []
+
+    def need(cond, msg):
+        if not bool(cond):
+            out.append(msg)
+
+    for name in ("rho0", "M", "A", "c0"):
+        need(v[name] > 0, f"{name} must be > 0 (got {v[name]:g})")
+    need(v["n"] > 0, f"n must be > 0 (got {v['n']:g}); the paper's sand has n = 1.8")
+    need(v["B"] > 0, f"B must be > 0 (got {v['B']:g})")
+    need(v["rho1"] > v["rho0"], f"rho1 must exceed rho0 = {v['rho0']:g} kg/m^3 (got {v['rho1']:g})")
+    need(v["rho4"] > v["rho1"], f"rho4 must exceed rho1 = {v['rho1']:g} kg/m^3 (got {v['rho4']:g})")
+    eps4 = 1.0 - v["rho0"] / v["rho4"]
+    need(1.0 - v["B"] * eps4 > 0,
+         f"B = {v['B']:g} puts rho4 = {v['rho4']:g} past the Hugoniot singularity "
+         f"(need 1 - B*eps4 > 0, eps4 = {eps4:.4f}); lower B or rho4")
+    for name in ("bezier_a", "bezier_b"):
+        need(v[name] > 0, f"{name} must be > 0 (got {v[name]:g})")
+    need(v["G"] >= 0, f"G must be >= 0 Pa (got {v['G']:g}); G = 0 is shear-free sand")
+    need(v["alpha"] >= 0, f"alpha must be >= 0 (got {v['alpha']:g})")
+    need(v["cohesion"] >= 0, f"cohesion must be >= 0 Pa (got {v['cohesion']:g})")
+    need(v["gamma_c"] >= 1, f"gamma_c must be >= 1 (got {v['gamma_c']:g})")
+    need(v["gamma_p"] >= 1, f"gamma_p must be >= 1 (got {v['gamma_p']:g})")
+    need(v["yield_cap"] > 0, f"yield_cap must be > 0 Pa or inf (got {v['yield_cap']:g})")
+    if not out:
+        c = _bezier_rho_derivative_coefficients(v)
+        # Bernstein quadratic c0 (1-w)² + 2 c1 w (1-w) + c2 w² is > 0 on [0, 1] iff c0, c2 > 0
+        # and c1 > -sqrt(c0 c2).
+        mono = c[0] > 0 and c[2] > 0 and c[1] > -np.sqrt(c[0] * c[2])
+        need(mono, "bezier_a / bezier_b make the Bézier junction's rho(w) non-monotone "
+                   f"(rho2 = {v['rho1'] * (1 + v['bezier_a']):.1f}, "
+                   f"rho3 = {v['rho4'] * (1 - v['bezier_b']):.1f} kg/m^3); use smaller values")
+    return out
+
+
+def _bezier_rho_derivative_coefficients(v):
+    rho1, rho4 = v["rho1"], v["rho4"]
+    rho2 = (1 + v["bezier_a"]) * rho1
+    rho3 = (1 - v["bezier_b"]) * rho4
+    return rho2 - rho1, rho3 - rho2, rho4 - rho3
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading curve
+# ----------------------------------------------------------------------------------------------
+
+def _strain(rho, params):
+    return 1.0 - params.rho0 / rho
+
+
+def _power_law(eps, params):
+    """``M eps**n`` and ``dp/deps``; zero (with zero slope) for eps <= 0. Safe gradients."""
+    pos = eps > 0
+    e = jnp.where(pos, eps, 1.0)
+    p = jnp.where(pos, params.M * e**params.n, 0.0)
+    dp = jnp.where(pos, params.M * params.n * e ** (params.n - 1.0), 0.0)
+    return p, dp
+
+
+def _hugoniot(eps, params):
+    """``rho0 A² eps / (1 - B eps)²`` and ``dp/deps``, with the tangent-line limiter past
+    ``eps_lim = HUGONIOT_LIMIT_FRACTION / B``."""
+    eps_lim = HUGONIOT_LIMIT_FRACTION / params.B
+    k = params.rho0 * params.A**2
+
+    def exact(e):
+        d = 1.0 - params.B * e
+        return k * e / d**2, k * (1.0 + params.B * e) / d**3
+
+    beyond = eps > eps_lim
+    p_in, dp_in = exact(jnp.where(beyond, eps_lim, eps))
+    p = jnp.where(beyond, p_in + dp_in * (eps - eps_lim), p_in)
+    return p, dp_in
+
+
+def bezier_control_points(params: SandParams):
+    """Control points ``(rho_i, p_i)``, i = 1..4, of the Bézier junction (DESIGN.md §3.1).
+
+    ``rho2 = (1 + bezier_a) rho1`` and ``rho3 = (1 - bezier_b) rho4`` (the paper's garbled
+    "rho2 = 1 + alpha rho1"); ``p2``, ``p3`` lie on the tangents of the power law at ``rho1`` and
+    of the Hugoniot at ``rho4``.  Returns two tuples of four scalars: densities (kg/m³) and
+    pressures (Pa).
+    """
+    rho0 = params.rho0
+    rho1, rho4 = params.rho1, params.rho4
+    p1, dp1 = _power_law(1.0 - rho0 / rho1, params)
+    p4, dp4 = _hugoniot(1.0 - rho0 / rho4, params)
+    slope1 = dp1 * rho0 / rho1**2  # dp/drho = dp/deps * rho0 / rho²
+    slope4 = dp4 * rho0 / rho4**2
+    rho2 = (1.0 + params.bezier_a) * rho1
+    rho3 = (1.0 - params.bezier_b) * rho4
+    p2 = p1 + slope1 * (rho2 - rho1)
+    p3 = p4 - slope4 * (rho4 - rho3)
+    return (rho1, rho2, rho3, rho4), (p1, p2, p3, p4)
+
+
+def _bernstein(c, w):
+    u = 1.0 - w
+    return u**3 * c[0] + 3 * w * u**2 * c[1] + 3 * w**2 * u * c[2] + w**3 * c[3]
+
+
+def _bernstein_derivative(c, w):
+    u = 1.0 - w
+    return 3 * (u**2 * (c[1] - c[0]) + 2 * w * u * (c[2] - c[1]) + w**2 * (c[3] - c[2]))
+
+
+def _bezier(rho, params):
+    """Pressure and dp/drho on the Bézier junction for ``rho1 <= rho <= rho4``.
+
+    ``rho(w) = rho`` is solved by safeguarded Newton steps (clipped to [0, 1]) without
+    gradient, then one more Newton step with gradient: at convergence that last step carries
+    exactly the implicit-function derivative ``dw = -(d rho(w)) / rho'(w)``.
+    """
+    rc, pc = bezier_control_points(params)
+    rho_in = jnp.clip(rho, params.rho1, params.rho4)
+    rc_ng = jax.tree_util.tree_map(jax.lax.stop_gradient, rc)
+    target = jax.lax.stop_gradient(rho_in)
+    w = (target - rc_ng[0]) / (rc_ng[3] - rc_ng[0])
+    for _ in range(_BEZIER_NEWTON_STEPS):
+        w = jnp.clip(w - (_bernstein(rc_ng, w) - target) / _bernstein_derivative(rc_ng, w), 0.0, 1.0)
+    w = jax.lax.stop_gradient(w)
+    w = w - (_bernstein(rc, w) - rho_in) / _bernstein_derivative(rc, w)
+    p = _bernstein(pc, w)
+    slope = _bernstein_derivative(pc, w) / _bernstein_derivative(rc, w)
+    return p, slope
+
+
+def _loading(rho, params):
+    rho = jnp.asarray(rho)
+    eps = _strain(rho, params)
+    p_pow, dpe_pow = _power_law(eps, params)
+    p_hug, dpe_hug = _hugoniot(eps, params)
+    p_bez, slope_bez = _bezier(rho, params)
+    deps_drho = params.rho0 / rho**2
+    in_power = rho <= params.rho1
+    in_hug = rho >= params.rho4
+    p = jnp.where(in_power, p_pow, jnp.where(in_hug, p_hug, p_bez))
+    slope = jnp.where(in_power, dpe_pow * deps_drho, jnp.where(in_hug, dpe_hug * deps_drho, slope_bez))
+    return p, slope
+
+
+def loading_pressure(rho: ArrayLike, params: SandParams) -> Array:
+    """Pressure on the loading curve ``p = f(rho)`` (DESIGN.md §3.1), Pa.
+
+    Args:
+        rho: density, kg/m³, any shape.  ``rho <= rho0`` gives 0 (no tension).
+        params: soil constants.
+
+    Returns:
+        ``p`` with the shape of ``rho``, Pa.  Past the Hugoniot's safe strain
+        ``HUGONIOT_LIMIT_FRACTION / B`` the curve continues along its tangent (documented
+        limiter); called with concrete arrays outside jit, such densities raise ``ValueError``.
+    """
+    _maybe_check(rho, params)
+    return _loading(rho, params)[0]
+
+
+def loading_slope(rho: ArrayLike, params: SandParams) -> Array:
+    """``df/drho`` on the loading curve, m²/s² (the square of the loading sound speed)."""
+    return _loading(rho, params)[1]
+
+
+def hugoniot_limit_density(params: SandParams) -> Array:
+    """Density (kg/m³) past which the Hugoniot limiter replaces ``(1 - B eps)^-2``."""
+    return params.rho0 / (1.0 - HUGONIOT_LIMIT_FRACTION / params.B)
+
+
+def check_density(rho, params: SandParams) -> None:
+    """Raise ``ValueError`` if any concrete density lies past the Hugoniot's safe strain."""
+    rho_np = np.asarray(rho)
+    lim = float(hugoniot_limit_density(params))
+    if rho_np.size and np.nanmax(rho_np) > lim:
+        raise ValueError(
+            f"density {np.nanmax(rho_np):.1f} kg/m^3 is past the Hugoniot's safe strain "
+            f"(eps = {HUGONIOT_LIMIT_FRACTION}/B, rho = {lim:.1f} kg/m^3; the shock adiabat is "
+            f"singular at eps = 1/B). Lower the impact velocity or use a smaller B.")
+
+
+def _maybe_check(rho, params):
+    if isinstance(rho, jax.core.Tracer) or any(
+            isinstance(x, jax.core.Tracer) for x in (params.rho0, params.B)):
+        return
+    check_density(rho, params)
+
+
+# ----------------------------------------------------------------------------------------------
+# Unloading / reloading
+# ----------------------------------------------------------------------------------------------
+
+UnloadingLaw = Callable[..., tuple]
+
+
+def two_segment_unloading(rho, rho_max, p_max, loading_slope_max, params: SandParams):
+    """The project's reading of the paper's "two-segment" relief line (an ASSUMPTION).
+
+    From the turning point ``(rho_max, p_max)`` with loading slope ``c_L² = f'(rho_max)``:
+    ``c_u² = c0² + gamma_c² c_L²``; segment 1 of slope ``c_u²`` down to ``p_max / gamma_p``;
+    segment 2 of slope ``c_u² / gamma_c`` down to ``p = 0`` at the residual density; zero
+    below (loose sand, free to separate).  Reloading retraces the line.
+
+    Args:
+        rho, rho_max: current and maximum density, kg/m³ (``rho <= rho_max``).
+        p_max, loading_slope_max: ``f(rho_max)`` (Pa) and ``f'(rho_max)`` (m²/s²).
+        params: soil constants.
+
+    Returns:
+        ``(p, slope)``: pressure (Pa) and ``dp/drho`` (m²/s²) on the relief line.
+    """
+    cu2 = params.c0**2 + params.gamma_c**2 * loading_slope_max
+    p_break = p_max / params.gamma_p
+    rho_break = rho_max - (p_max - p_break) / cu2
+    c2_sq = cu2 / params.gamma_c
+    on_first = rho >= rho_break
+    p1 = p_max - cu2 * (rho_max - rho)
+    p2 = jnp.maximum(p_break - c2_sq * (rho_break - rho), 0.0)
+    p = jnp.where(on_first, p1, p2)
+    slope = jnp.where(on_first, cu2, jnp.where(p2 > 0, c2_sq, 0.0))
+    return p, slope
+
+
+def _pressure_and_slope(rho, rho_max, params, unloading):
+    rho = jnp.asarray(rho)
+    rho_max = jnp.maximum(jnp.asarray(rho_max), params.rho0)
+    p_load, s_load = _loading(rho, params)
+    p_star, s_star = _loading(rho_max, params)
+    p_un, s_un = unloading(rho, rho_max, p_star, s_star, params)
+    loading = rho >= rho_max
+    return jnp.where(loading, p_load, p_un), jnp.where(loading, s_load, s_un)
+
+
+def pressure(rho: ArrayLike, rho_max: ArrayLike, params: SandParams,
+             unloading: UnloadingLaw = two_segment_unloading) -> Array:
+    """Pressure (Pa) on the current branch: loading curve where ``rho >= rho_max``, else the
+    relief / reloading line from ``rho_max`` (the maximum density reached, kg/m³).
+
+    Continuous in ``rho`` and ``rho_max``.  ``unloading`` is the swappable relief law, a
+    function ``(rho, rho_max, p_max, loading_slope_max, params) -> (p, dp/drho)`` such as
+    :func:`two_segment_unloading`.
+    """
+    return _pressure_and_slope(rho, rho_max, params, unloading)[0]
+
+
+def sound_speed(rho: ArrayLike, rho_max: ArrayLike, params: SandParams,
+                unloading: UnloadingLaw = two_segment_unloading) -> Array:
+    """Bulk sound speed ``sqrt(dp/drho)`` on the current branch, m/s (0 in loose sand)."""
+    slope = _pressure_and_slope(rho, rho_max, params, unloading)[1]
+    pos = slope > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, slope, 1.0)), 0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Strength
+# ----------------------------------------------------------------------------------------------
+
+def yield_shear_stress(p: ArrayLike, params: SandParams) -> Array:
+    """``sqrt(F(p)) = max(2 alpha p + b, 0) / sqrt(3)``, Pa, capped by ``params.yield_cap``.
+
+    Written without a square root so that its gradient is finite at ``p = 0``.
+    """
+    k = jnp.maximum(2.0 * params.alpha * jnp.asarray(p) + params.cohesion, 0.0) / np.sqrt(3.0)
+    return jnp.minimum(k, params.yield_cap)
+
+
+def yield_limit(p: ArrayLike, params: SandParams) -> Array:
+    """``F(p) = (2 alpha p + b)² / 3`` of (2.5), Pa²: the bound on ``J2``; 0 in tension."""
+    return yield_shear_stress(p, params) ** 2
+
+
+def second_invariant(s: ArrayLike) -> Array:
+    """``J2 = ½ s:s`` of deviators with trailing axis ``(s_rr, s_zz, s_thth, s_rz)``, Pa²."""
+    s = jnp.asarray(s)
+    return 0.5 * (s[..., 0] ** 2 + s[..., 1] ** 2 + s[..., 2] ** 2 + 2.0 * s[..., 3] ** 2)
+
+
+def radial_return(s: ArrayLike, p: ArrayLike, params: SandParams) -> Array:
+    """Scale the deviator onto the yield surface where ``J2 > F(p)`` (the paper's
+    normalisation), unchanged elsewhere.
+
+    Args:
+        s: deviator, shape ``(..., 4)``, Pa.
+        p: pressure, shape ``(...)``, Pa.
+
+    Returns:
+        The returned deviator, shape ``(..., 4)``, Pa.  Safe ``where`` forms keep gradients
+        finite at ``s = 0`` and at ``p = 0``.
+    """
+    s = jnp.asarray(s)
+    j2 = second_invariant(s)
+    k = yield_shear_stress(p, params)
+    over = j2 > k**2
+    scale = jnp.where(over, k / jnp.sqrt(jnp.where(over, j2, 1.0)), 1.0)
+    return s * scale[..., None]
+
+
+def deviator_update(s: ArrayLike, velocity_gradient: ArrayLike, hoop_rate: ArrayLike,
+                    dt: ArrayLike, params: SandParams, p: ArrayLike | None = None) -> Array:
+    """One explicit step of the Jaumann deviator equation (DESIGN.md §3.4), then radial return.
+
+    ``s <- R (s) R^T + 2 G dt (D - tr(D)/3 I)`` with ``R = exp(W dt)`` the exact rotation of the
+    in-plane spin ``W_rz = ½(dv_r/dz - dv_z/dr)``: the first-order form
+    ``s + dt (W s - s W)`` of the paper, integrated exactly, so a rigid spin leaves ``J2`` and
+    the trace unchanged to round-off.
+
+    Args:
+        s: deviator ``(..., 4)`` = (s_rr, s_zz, s_thth, s_rz), Pa.
+        velocity_gradient: ``(..., 2, 2)``, ``L[i, j] = dv_i/dx_j`` with (r, z) ordering, 1/s.
+        hoop_rate: ``D_thth = v_r / r``, shape ``(...)``, 1/s.
+        dt: time step, s.
+        params: soil constants (uses ``G`` and the strength constants).
+        p: pressure (Pa) for the yield limit; ``None`` skips the return (elastic trial only).
+
+    Returns:
+        Updated deviator ``(..., 4)``, Pa.
+    """
+    s = jnp.asarray(s)
+    L = jnp.asarray(velocity_gradient)
+    d_rr, d_zz = L[..., 0, 0], L[..., 1, 1]
+    d_tt = jnp.asarray(hoop_rate)
+    d_rz = 0.5 * (L[..., 0, 1] + L[..., 1, 0])
+    spin = 0.5 * (L[..., 0, 1] - L[..., 1, 0])
+    mean = (d_rr + d_zz + d_tt) / 3.0
+
+    theta = spin * dt
+    c, sn = jnp.cos(theta), jnp.sin(theta)
+    s_rr, s_zz, s_tt, s_rz = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
+    # R s R^T with R = [[c, sn], [-sn, c]]
+    r_rr = c * c * s_rr + 2 * c * sn * s_rz + sn * sn * s_zz
+    r_zz = sn * sn * s_rr - 2 * c * sn * s_rz + c * c * s_zz
+    r_rz = c * sn * (s_zz - s_rr) + (c * c - sn * sn) * s_rz
+
+    two_g_dt = 2.0 * params.G * dt
+    new = jnp.stack([
+        r_rr + two_g_dt * (d_rr - mean),
+        r_zz + two_g_dt * (d_zz - mean),
+        s_tt + two_g_dt * (d_tt - mean),
+        r_rz + two_g_dt * d_rz,
+    ], axis=-1)
+    if p is None:
+        return new
+    return radial_return(new, p, params)
