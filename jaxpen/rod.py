@@ -25,7 +25,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-__all__ = ["RodProperties", "RodState", "rod_substeps", "rod_init", "rod_advance", "rod_gauge_force"]
+from .drives import AbstractDrive
+
+__all__ = ["MeasuringRod", "RodDriveState", "RodProperties", "RodState", "rod_substeps", "rod_init", "rod_advance", "rod_gauge_force"]
 
 
 class RodProperties(eqx.Module):
@@ -127,3 +129,45 @@ def rod_gauge_force(rod, state: RodState):
     """Axial force ``S sigma`` (N, compression positive) in the cell at the gauge station."""
     index = min(rod.cells - 1, int(rod.gauge_position / _cell_size(rod)))
     return math.pi * rod.radius**2 * state.sigma[index]
+
+
+class RodDriveState(eqx.Module):
+    """State of a :class:`MeasuringRod` drive: tip position ``z`` (m), the bar, and the impact
+    velocity at which the rod's far end keeps moving (m/s)."""
+
+    position: Float[Array, ""]
+    bar: RodState
+    impact_velocity: Float[Array, ""]
+
+
+class MeasuringRod(AbstractDrive):
+    """Drive: the nose is the end of a long elastic–perfectly-plastic measuring rod.
+
+    In the soil frame the rod enters at the impact velocity; the soil's resistance launches a
+    compression wave up the bar, and ``Result.rod_force`` is ``S sigma`` at the gauge station
+    ``rod.gauge_position`` (default 50 mm behind the nose).  ``MeasuringRod()`` is the paper's
+    steel rod (yield 1.8 GPa); ``MeasuringRod(yield_stress=0.3e9)`` its soft variant.
+    """
+
+    rod: RodProperties
+
+    def __init__(self, rod: RodProperties | None = None, **rod_fields):
+        if rod is not None and rod_fields:
+            raise ValueError("give either a RodProperties or its fields as keywords, not both")
+        self.rod = rod if rod is not None else RodProperties(**rod_fields)
+
+    def init(self, velocity, position=0.0):
+        v = jnp.asarray(velocity)
+        return RodDriveState(position=jnp.asarray(position, v.dtype) + jnp.zeros_like(v),
+                             bar=rod_init(self.rod, v), impact_velocity=v)
+
+    def advance(self, state, force, dt):
+        bar = rod_advance(self.rod, state.bar, force, dt, state.impact_velocity)
+        return RodDriveState(position=state.position + dt * bar.u[0], bar=bar,
+                             impact_velocity=state.impact_velocity)
+
+    def velocity(self, state):
+        return state.bar.u[0]
+
+    def rod_force(self, state):
+        return rod_gauge_force(self.rod, state.bar)
