@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 
 from . import soil  # noqa: E402
 
-__all__ = ["loading_diagram"]
+__all__ = ["loading_diagram", "piston_face_stress"]
 
 
 def loading_diagram(params: soil.SandParams | None = None, rho_max: float | None = None,
@@ -46,5 +46,40 @@ def loading_diagram(params: soil.SandParams | None = None, rho_max: float | None
     ax.set_title("Loading diagram of sand (Grigoryan's model)")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def piston_face_stress(velocities=(100.0, 276.0, 400.0), params: soil.SandParams | None = None,
+                       **column_kwargs):
+    """Piston-face stress history of the 1D uniaxial-strain column against the exact shock
+    stress (DESIGN.md §3.5), one curve per piston speed.
+
+    Args:
+        velocities: piston speeds, m/s.
+        params: soil constants (default sand if ``None``).
+        **column_kwargs: passed to :func:`jaxpen.column.piston` (``cells``, ``duration``, ...).
+
+    Returns:
+        A ``Figure``: time in µs against compressive face stress in MPa; dashed lines are the
+        exact plateau values :func:`jaxpen.analytic.piston_shock`.
+    """
+    from . import analytic, column  # local: keep `import jaxpen.plots` light
+
+    params = soil.SandParams() if params is None else params
+    fig, ax = plt.subplots(figsize=(6.0, 4.5))
+    for i, u in enumerate(velocities):
+        result = column.piston(float(u), params, **column_kwargs)
+        exact = float(analytic.piston_shock(float(u), params).stress)
+        t_us = np.asarray(result.t) * 1e6
+        ax.plot(t_us, np.asarray(result.face_stress) * 1e-6, color=f"C{i}", lw=1.2,
+                label=f"U = {u:g} m/s (1D column)")
+        ax.axhline(exact * 1e-6, color=f"C{i}", ls="--", lw=1.0,
+                   label=f"exact σ = {exact * 1e-6:.1f} MPa")
+    ax.set_xlabel("time t (µs)")
+    ax.set_ylabel("piston-face stress (MPa, compression > 0)")
+    ax.set_title("Piston driven into sand: face stress vs the exact shock state")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     return fig

@@ -1,0 +1,428 @@
+"""Analytic relations of the source paper (DESIGN.md §3.5 and §7), differentiable in JAX.
+
+* :func:`uniaxial_stress` — compressive axial stress ``sigma(rho) = p(rho) + q(rho)`` on the
+  monotonic uniaxial-strain loading path;
+* :func:`piston_shock` — the single shock driven by a piston at constant speed into sand at rest
+  (the paper's (3.5)–(3.6));
+* :func:`quasi_steady_force` — the paper's (3.1) for a flat end or a hemisphere;
+* :func:`cone_drag_coefficient` — the paper's (3.2) with the shock density from (3.3) ("seed") or
+  from (3.6) ("refined").
+
+Every function is differentiable with respect to every field of :class:`~jaxpen.soil.SandParams`
+and vmaps over its velocity argument.  Root solves use ``optimistix.root_find`` with
+``optimistix.Bisection``; their derivatives come from the implicit function theorem (optimistix'
+default ``ImplicitAdjoint``), never from unrolling the iterations.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Float
+
+from . import soil
+from .soil import SandParams
+
+__all__ = [
+    "ShockState",
+    "uniaxial_stress",
+    "uniaxial_deviator",
+    "piston_shock",
+    "loading_density",
+    "quasi_steady_force",
+    "cone_drag_coefficient",
+    "cone_coefficient_from_density",
+]
+
+#: Number of grid intervals in ``ln(rho/rho0)`` used to locate the minimiser of the deviator's
+#: inf-convolution (see :func:`uniaxial_deviator`); the minimiser is then refined (Hermite cubic),
+#: so this only has to resolve the basin, not the value.
+_Q_GRID = 256
+
+_ROOT_RTOL = 1e-15
+_ROOT_ATOL = 1e-11  # kg/m³ (and Pa-free: the unknown is always a density)
+
+
+def _is_concrete(*xs) -> bool:
+    leaves = jax.tree_util.tree_leaves(xs)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+# ----------------------------------------------------------------------------------------------
+# Uniaxial-strain loading path
+# ----------------------------------------------------------------------------------------------
+
+def _deviator_cap(y, params):
+    """Cap on ``q = |s_zz|`` at ``ln(rho/rho0) = y``: ``J2 = 3/4 q² <= k²`` -> ``q <= 2k/sqrt 3``
+    with ``k = yield_shear_stress(p)``, i.e. ``(2/3)(2 alpha p + b)`` without a yield cap; its
+    derivative ``dq_cap/dy`` in closed form; and ``p`` (Pa)."""
+    rho = params.rho0 * jnp.exp(y)
+    p, dp_drho = soil._loading(rho, params)
+    cap = 2.0 / np.sqrt(3.0) * soil.yield_shear_stress(p, params)
+    raw = 2.0 * params.alpha * p + params.cohesion
+    active = (raw > 0) & (raw / np.sqrt(3.0) < params.yield_cap)
+    dcap = jnp.where(active, (4.0 / 3.0) * params.alpha * dp_drho * rho, 0.0)
+    return cap, dcap, p
+
+
+def uniaxial_deviator(rho: ArrayLike, params: SandParams) -> Array:
+    # (docstring below; the work is jitted once per shape: op-by-op dispatch of the 257-point
+    # grid and its refinement would be ~100x slower)
+    return _uniaxial_deviator_jit(jnp.asarray(rho, dtype=jnp.result_type(float)), params)[0]
+
+
+def _uniaxial_deviator(rho, params):
+    """Deviator magnitude ``q = |s_zz|`` (Pa) after monotonic uniaxial compression from ``rho0``
+    to ``rho`` (kg/m³, any shape); 0 for ``rho <= rho0``.
+
+    The rate law is ``dq/dy = k = (4/3) G`` while ``q < c(y)`` and ``q = c(y)`` (the yield cap)
+    otherwise, with ``y = ln(rho/rho0)`` and ``q(0) = 0``.  Its exact solution is the
+    inf-convolution
+
+        ``q(x) = k x + min(0, min_{0 <= y <= x} [c(y) - k y])``
+
+    (the largest function that starts at 0, never grows faster than ``k`` and never exceeds the
+    cap).  With ``b = 0`` the cap binds first (``c'(0) = 0 < k``) and releases where
+    ``c'(y*) = k``, after which ``q`` grows elastically from ``c(y*)``.
+
+    Method: ``g(y) = c(y) - k y`` is sampled on ``_Q_GRID + 1`` equally spaced points of
+    ``[0, x]`` (with the closed-form ``g'``); the minimiser is refined inside the grid interval
+    where ``g'`` changes sign, as the root of the derivative of the cubic Hermite interpolant of
+    ``g`` (values and slopes at the interval's ends).  The minimiser is
+    held fixed under differentiation (``stop_gradient``): by the envelope theorem that gives the
+    exact first derivatives with respect to ``rho`` and every parameter.  The end point ``y = x``
+    (cap binding now) and the elastic branch (``min = 0``) are candidates of the ``min`` with
+    their full gradients.  Accuracy: ~1e-12 relative in ``q`` and ~1e-9 in its
+    gradients (``h = x / 256``); compared with an explicit capped integration of 1e5 steps and
+    with finite differences in the tests.
+    """
+    rho = jnp.asarray(rho, dtype=jnp.result_type(float))
+    k = (4.0 / 3.0) * params.G
+    x = jnp.log(jnp.maximum(rho, params.rho0) / params.rho0)
+    frac = jnp.linspace(0.0, 1.0, _Q_GRID + 1)
+    y_grid = x[..., None] * frac  # (..., N+1)
+    c_grid, dc_grid, p_grid = _deviator_cap(y_grid, params)
+    g_grid = c_grid - k * y_grid
+
+    # Locate the minimiser without gradient and without further evaluations of the loading
+    # curve (this runs inside root solves, where every copy of the soil model costs compile
+    # time): on the grid interval where g' = c' - k (closed form) changes sign next to the grid
+    # minimum, g is interpolated by the cubic Hermite polynomial of its end values and slopes,
+    # whose derivative (a quadratic) is solved for its root in closed form.  The Hermite
+    # derivative is O(h^3)-accurate, so g'(y_ref) ~ 0 to ~1e-9 relative: what the
+    # envelope-theorem gradient below needs (a parabola through three values was not enough:
+    # gradients were off by ~1e-5).
+    g_ng = jax.lax.stop_gradient(g_grid)
+    d_ng = jax.lax.stop_gradient(dc_grid - k)
+    x_ng = jax.lax.stop_gradient(x)
+    h = x_ng / _Q_GRID
+    take = lambda a, i: jnp.take_along_axis(a, i[..., None], axis=-1)[..., 0]  # noqa: E731
+    jm = jnp.argmin(g_ng, axis=-1)
+    j = jnp.clip(jnp.where(take(d_ng, jm) > 0, jm - 1, jm), 0, _Q_GRID - 1)  # interval [j, j+1]
+    g0, g1, s0, s1 = take(g_ng, j), take(g_ng, j + 1), take(d_ng, j) * h, take(d_ng, j + 1) * h
+    bracket = (s0 <= 0) & (s1 > 0)
+    a2 = 3.0 * (s0 + s1) - 6.0 * (g1 - g0)   # Hermite: g'(t) h = a2 t² + a1 t + s0, t in [0, 1]
+    a1 = s1 - s0 - a2
+    # the upward crossing in [0, 1] of a2 t² + a1 t + s0 (s0 <= 0 < a2 + a1 + s0) in the
+    # cancellation-free form t = -2 s0 / (a1 + sqrt(a1² - 4 a2 s0)), valid for either sign of
+    # a2 (and a2 = 0); safe wheres keep it finite off the bracket
+    disc = a1**2 - 4.0 * a2 * s0
+    root = jnp.sqrt(jnp.where(bracket & (disc > 0), disc, 1.0))
+    denom = a1 + root
+    good = bracket & (disc > 0) & (denom > 0)
+    t_root = jnp.where(good, jnp.clip(-2.0 * s0 / jnp.where(good, denom, 1.0), 0.0, 1.0), 0.0)
+    y_ref = jnp.clip((j + t_root) * h, 0.0, x_ng)
+    # a minimiser at the end point y = x means the cap binds now: keep y = x *with* its
+    # gradient there (q = c(x), dq/dx = c'(x)); an interior one is held fixed (envelope theorem)
+    y_ref = jnp.where(y_ref >= x_ng, x, jax.lax.stop_gradient(y_ref))
+    g_ref = _deviator_cap(y_ref, params)[0] - k * y_ref
+
+    g_min = jnp.minimum(jnp.min(g_grid, axis=-1), g_ref)
+    # also return p(rho) from the grid's end point (rho0 exp(x) = rho to 1 ulp): one fewer
+    # evaluation of the loading curve to compile inside the root solves
+    return k * x + jnp.minimum(g_min, 0.0), p_grid[..., -1]
+
+
+_uniaxial_deviator_jit = jax.jit(_uniaxial_deviator)
+uniaxial_deviator.__doc__ = _uniaxial_deviator.__doc__
+
+
+def uniaxial_stress(rho: ArrayLike, params: SandParams) -> Array:
+    """Compressive axial stress ``sigma = p + q`` (Pa, compression positive) on the monotonic
+    uniaxial-strain loading path from the stress-free state (DESIGN.md §3.5).
+
+    Args:
+        rho: density, kg/m³, any shape (0 stress for ``rho <= rho0``).
+        params: soil constants.
+
+    Returns:
+        ``sigma`` with the shape of ``rho``, Pa.  ``p`` is the loading curve
+        :func:`jaxpen.soil.loading_pressure` and ``q = |s_zz|`` is :func:`uniaxial_deviator`.
+    """
+    rho = jnp.asarray(rho, dtype=jnp.result_type(float))
+    soil._maybe_check(rho, params)  # clear error past the Hugoniot's safe strain (concrete only)
+    return _uniaxial_stress_jit(rho, params)
+
+
+def _uniaxial_stress(rho, params):
+    q, p = _uniaxial_deviator(rho, params)
+    return p + q
+
+
+_uniaxial_stress_jit = jax.jit(_uniaxial_stress)
+
+
+# ----------------------------------------------------------------------------------------------
+# Piston shock
+# ----------------------------------------------------------------------------------------------
+
+class ShockState(eqx.Module):
+    """State behind a steady shock in uniaxial strain (sand ahead at rest, stress-free).
+
+    Attributes:
+        density: density behind the shock, kg/m³.
+        stress: compressive axial stress behind the shock, Pa (compression positive).
+        shock_speed: shock speed relative to the sand ahead, m/s.
+        particle_velocity: velocity behind the shock (= the piston speed), m/s.
+    """
+
+    density: Float[Array, "..."]
+    stress: Float[Array, "..."]
+    shock_speed: Float[Array, "..."]
+    particle_velocity: Float[Array, "..."]
+
+
+def _bisect_root(fn, lower, upper, args):
+    """Scalar root of increasing ``fn(y, args)`` on ``[lower, upper]``; IFT derivatives."""
+    solver = optx.Bisection(rtol=_ROOT_RTOL, atol=_ROOT_ATOL, flip=False)
+    adjoint = optx.ImplicitAdjoint()  # derivatives by the implicit function theorem
+    sol = optx.root_find(fn, solver, 0.5 * (lower + upper), args,
+                         # ~50 halvings reach atol from an interval of ~1e3 kg/m³
+                         options=dict(lower=lower, upper=upper), max_steps=256, throw=False,
+                         adjoint=adjoint)
+    return sol.value
+
+
+def _rayleigh_residual(rho, args):
+    u, params = args
+    return _uniaxial_stress(rho, params) * (1.0 / params.rho0 - 1.0 / rho) - u**2
+
+
+def _check_positive(name, value):
+    if _is_concrete(value):
+        v = np.asarray(value)
+        if v.size and not np.all(v > 0):
+            raise ValueError(f"{name} must be > 0 (got {v.min():g}); it is a speed of "
+                             "compression into the sand, in m/s")
+
+
+def _piston_shock_scalar(u, params):
+    lower = params.rho0
+    upper = soil.hugoniot_limit_density(params)
+    rho = _bisect_root(_rayleigh_residual, lower, upper, (u, params))
+    # the stress from the Rayleigh line itself, sigma = U² rho0 rho / (rho - rho0): equal to
+    # sigma(rho) at the root (to ~1e-14 relative), identically so along the solution, hence with
+    # the same derivatives -- and one fewer copy of sigma(rho) to compile
+    sigma = u**2 * params.rho0 * rho / (rho - params.rho0)
+    return ShockState(density=rho, stress=sigma, shock_speed=sigma / (params.rho0 * u),
+                      particle_velocity=jnp.asarray(u, dtype=rho.dtype) + 0.0 * rho)
+
+
+def piston_shock(velocity: ArrayLike, params: SandParams) -> ShockState:
+    """Shock driven by a piston at constant ``velocity`` (m/s, > 0) into sand at rest.
+
+    Solves ``sigma(rho) (1/rho0 - 1/rho) = U²`` (the paper's (3.6) with ``u0 = sigma0 = 0``) for
+    the density behind the shock by bisection on ``[rho0, hugoniot_limit_density]`` (the residual
+    is increasing in ``rho``), then ``D = sigma / (rho0 U)``.
+
+    Args:
+        velocity: piston speed ``U``, m/s, scalar or any shape (vmapped element-wise).
+        params: soil constants (a single, unbatched ``SandParams``).
+
+    Returns:
+        :class:`ShockState` with fields of the shape of ``velocity``.
+
+    Raises:
+        ValueError: (concrete inputs only) ``velocity <= 0``, or a shock density past the
+            Hugoniot's safe strain ``0.95/B`` (where the soil model switches to its limiter).
+    """
+    u = jnp.asarray(velocity, dtype=jnp.result_type(float))
+    _check_positive("velocity", u)
+    if _is_concrete(u, params) and u.size:
+        lim = soil.hugoniot_limit_density(params)
+        sig_lim = _uniaxial_stress_jit(lim, params)  # jitted: eager dispatch costs ~1 s
+        u_max = float(jnp.sqrt(sig_lim * (1.0 / params.rho0 - 1.0 / lim)))
+        if float(jnp.max(u)) >= u_max:
+            raise ValueError(
+                f"piston speed {float(jnp.max(u)):g} m/s drives the sand past the Hugoniot's safe "
+                f"strain (rho = {float(lim):.1f} kg/m^3, reached at U = {u_max:.1f} m/s); lower "
+                "the velocity or B")
+    out = _piston_shock_batch(u.reshape(-1), params)
+    return jax.tree_util.tree_map(lambda a: a.reshape(u.shape), out)
+
+
+_piston_shock_batch = jax.jit(jax.vmap(_piston_shock_scalar, in_axes=(0, None)))
+
+
+def _loading_residual(rho, args):
+    p_target, params = args
+    return soil._loading(rho, params)[0] - p_target
+
+
+def loading_density(pressure: ArrayLike, params: SandParams) -> Array:
+    """Inverse of the loading curve: the density (kg/m³) with ``loading_pressure(rho) = p``.
+
+    Bisection on ``[rho0, hugoniot_limit_density]``; derivatives by the implicit function
+    theorem.  ``pressure`` in Pa, > 0, any shape.
+    """
+    p = jnp.asarray(pressure, dtype=jnp.result_type(float))
+    _check_positive("pressure", p)
+    if _is_concrete(p, params) and p.size:
+        p_lim = float(soil.loading_pressure(soil.hugoniot_limit_density(params), params))
+        if float(jnp.max(p)) >= p_lim:
+            raise ValueError(f"pressure {float(jnp.max(p)):g} Pa is past the Hugoniot's safe "
+                             f"strain (p = {p_lim:g} Pa); lower the velocity or B")
+
+    return _loading_density_batch(p.reshape(-1), params).reshape(p.shape)
+
+
+def _loading_density_scalar(p, params):
+    return _bisect_root(_loading_residual, params.rho0, soil.hugoniot_limit_density(params),
+                        (p, params))
+
+
+_loading_density_batch = jax.jit(jax.vmap(_loading_density_scalar, in_axes=(0, None)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Penetration estimates (DESIGN.md §7)
+# ----------------------------------------------------------------------------------------------
+
+def _nose_geometry(nose, radius):
+    """``(l, d)`` of (3.1) in metres: flat end -> compacted core ``l = R``, ``d = 2R``;
+    hemisphere -> separation at 60°, ``l = R (1 - cos 60°)``, ``d = 2 R sin 60°``."""
+    if isinstance(nose, str):
+        kind = nose.lower()
+        if radius is None:
+            raise ValueError(f'nose="{nose}" needs radius=... (m)')
+    else:
+        kind = {"FlatNose": "flat", "Hemisphere": "hemisphere"}.get(type(nose).__name__)
+        if kind is None:
+            raise ValueError(f"quasi_steady_force supports FlatNose and Hemisphere noses, got "
+                             f"{type(nose).__name__}; for a cone use cone_drag_coefficient")
+        if radius is not None:
+            raise ValueError("give the radius either on the nose object or as radius=, not both")
+        radius = nose.radius
+    radius = jnp.asarray(radius, dtype=jnp.result_type(float))
+    _check_positive("radius", radius)
+    if kind == "flat":
+        return radius, 2.0 * radius
+    if kind == "hemisphere":
+        sep = np.deg2rad(60.0)
+        return radius * (1.0 - np.cos(sep)), 2.0 * radius * np.sin(sep)
+    raise ValueError(f'nose must be "flat" or "hemisphere" (got "{nose}")')
+
+
+def quasi_steady_force(velocity: ArrayLike, nose, params: SandParams,
+                       drag_coefficient: ArrayLike = 1.0, *, radius: ArrayLike | None = None
+                       ) -> Array:
+    """Quasi-steady resistance force of the paper's (3.1), N:
+    ``F = Cx (1 + 4 alpha l/d) S rho0 V² / 2`` with ``S = pi d² / 4``.
+
+    Args:
+        velocity: penetration speed ``V``, m/s, any shape.
+        nose: ``"flat"`` or ``"hemisphere"`` (then ``radius=`` in m), or an object of class
+            ``FlatNose`` / ``Hemisphere`` with a ``.radius`` attribute (m).
+        params: soil constants (uses ``rho0`` and ``alpha``).
+        drag_coefficient: ``Cx`` (the paper uses 1).
+        radius: nose radius ``R``, m, when ``nose`` is a string.
+
+    Returns:
+        ``F`` (N), the shape of ``velocity`` broadcast with ``radius`` / ``drag_coefficient``.
+        Flat end: compacted core ``l = R, d = 2R``; hemisphere: flow separation at 60°,
+        ``l = 0.5 R, d = sqrt(3) R``.
+    """
+    v = jnp.asarray(velocity, dtype=jnp.result_type(float))
+    l, d = _nose_geometry(nose, radius)
+    area = np.pi * d**2 / 4.0
+    return drag_coefficient * (1.0 + 4.0 * params.alpha * l / d) * area * params.rho0 * v**2 / 2.0
+
+
+def cone_coefficient_from_density(density: ArrayLike, half_angle_deg: ArrayLike,
+                                  params: SandParams, friction_angle_deg: float = 30.0) -> Array:
+    """``Cx`` of a cone from the shock density, the paper's (3.2) divided by its ``S``.
+
+    The paper's (3.2) reads ``p = (2 sin²β / b) [b a^(ν/2) - (a^(ν/2-1) - 1)/(ν-2)
+    + (a^(ν/2) - 1)/ν] S`` with ``S = pi h² tan²β`` the cross-section of the cone at depth ``h``,
+    and calls the bracketed expression a "constant dimensionless contact pressure"; its ``Cx``
+    is "(3.2) divided by the cross-section area".  This project reads (3.2) as the resistance
+    force in units of ``rho0 V² / 2``, so
+
+        ``Cx = F / (½ rho0 V² S) = (2 sin²β / b) [b a^(ν/2) - (a^(ν/2-1) - 1)/(ν-2)
+        + (a^(ν/2) - 1)/ν]``,
+
+    with ``b = rho0/rho``, ``a = 1/(1 - b)``, ``ν = 2 sin φ / (1 + sin φ)``, ``φ`` the friction
+    angle (30° in the paper), normalised with ``rho0`` as in the paper's (3.4).  ``V`` enters only
+    through ``rho``.  (An interpretation of a garbled formula: DESIGN.md §7.)
+
+    Args:
+        density: shock density, kg/m³ (> rho0), any shape.
+        half_angle_deg: cone half-angle ``β``, degrees.
+        params: soil constants (uses ``rho0``).
+        friction_angle_deg: ``φ``, degrees.
+    """
+    beta = jnp.deg2rad(jnp.asarray(half_angle_deg, dtype=jnp.result_type(float)))
+    sin_phi = np.sin(np.deg2rad(friction_angle_deg))
+    nu = 2.0 * sin_phi / (1.0 + sin_phi)
+    rho = jnp.asarray(density, dtype=jnp.result_type(float))
+    b = params.rho0 / rho
+    a = 1.0 / (1.0 - b)
+    bracket = (b * a ** (nu / 2) - (a ** (nu / 2 - 1) - 1.0) / (nu - 2.0)
+               + (a ** (nu / 2) - 1.0) / nu)
+    return 2.0 * jnp.sin(beta) ** 2 / b * bracket
+
+
+def cone_drag_coefficient(velocity: ArrayLike, half_angle_deg: ArrayLike, params: SandParams,
+                          method: str = "seed", friction_angle_deg: float = 30.0) -> Array:
+    """Drag coefficient ``Cx`` of a cone of half-angle ``β`` penetrating at ``V`` (DESIGN.md §7).
+
+    The shock density that (3.2) needs comes from
+
+    * ``method="seed"``: the paper's (3.3) shock pressure ``p = rho0 tan²β V²``, then the density
+      on the loading curve, ``loading_pressure(rho) = p`` (:func:`loading_density`);
+    * ``method="refined"``: (3.6), ``sigma(rho) (1/rho0 - 1/rho) = V² sin²β`` with the uniaxial
+      ``sigma`` of :func:`uniaxial_stress`, i.e. :func:`piston_shock` at ``U = V sin β`` (the
+      paper prints ``U = V sin²β`` but squares ``V sin β``).
+
+    Then :func:`cone_coefficient_from_density`.  Both root solves are bisections with
+    implicit-function-theorem derivatives.
+
+    Args:
+        velocity: ``V``, m/s, > 0, any shape.
+        half_angle_deg: ``β``, degrees, in (0, 90); broadcast with ``velocity``.
+        params: soil constants.
+        method: ``"seed"`` or ``"refined"``.
+        friction_angle_deg: ``φ`` of ``ν``, degrees (the paper: 30).
+
+    Returns:
+        ``Cx`` (dimensionless), the broadcast shape of ``velocity`` and ``half_angle_deg``.
+    """
+    v = jnp.asarray(velocity, dtype=jnp.result_type(float))
+    beta_deg = jnp.asarray(half_angle_deg, dtype=jnp.result_type(float))
+    _check_positive("velocity", v)
+    if _is_concrete(beta_deg):
+        bd = np.asarray(beta_deg)
+        if not np.all((bd > 0) & (bd < 90)):
+            raise ValueError(f"half_angle_deg must lie in (0, 90) degrees (got {bd})")
+    v, beta_deg = jnp.broadcast_arrays(v, beta_deg)
+    beta = jnp.deg2rad(beta_deg)
+    if method == "seed":
+        rho = loading_density(params.rho0 * jnp.tan(beta) ** 2 * v**2, params)
+    elif method == "refined":
+        rho = piston_shock(v * jnp.sin(beta), params).density
+    else:
+        raise ValueError(f'method must be "seed" or "refined" (got "{method}")')
+    return cone_coefficient_from_density(rho, beta_deg, params, friction_angle_deg)
