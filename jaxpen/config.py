@@ -1,0 +1,239 @@
+"""Static configuration of a penetration run (:class:`SimConfig`) and the quantities derived
+from it (grid, time step, step counts).
+
+Everything here is structure: changing a field recompiles the solver.  Soil constants, the
+impact velocity and the friction coefficient are dynamic (traced) and live elsewhere.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from . import soil
+from .bodies import AbstractNose, FlatNose
+from .drives import AbstractDrive, ConstantVelocity
+
+__all__ = ["SimConfig"]
+
+
+class SimConfig(eqx.Module):
+    """Static configuration of a run (hashable; defaults fit the source paper's 20 mm rod).
+
+    Attributes:
+        nose: the body's nose (its ``radius`` R sets the grid spacing).
+        drive: how the body moves (:class:`~jaxpen.ConstantVelocity`, :class:`~jaxpen.FreeFlight`).
+        cells_per_radius: grid cells across R; spacing ``h = R / cells_per_radius``.
+        container_radius: radius of the sand container (slip side wall), m.  Default 4R.
+        soil_depth: depth of sand below the free surface ``z = 0`` (slip bottom), m.  Default
+            12R: the shock's reflection from the bottom does not reach the body within 150 µs.
+        headroom: empty space above the surface for the body and the ejecta, m.
+        duration: simulated time, s.
+        output_interval: time between outputs, s; each force sample is the mean over it.
+        particles_per_cell: material points per cell along each axis (2 → 2×2).
+        dt: fixed time step, s, or ``None`` for the CFL rule (rounded down so that a whole
+            number of steps fits an output interval).
+        max_velocity: largest body speed that the static CFL estimate covers, m/s.
+        cfl: safety factor on the CFL step ``h / (c_max + max_velocity)``.
+        viscosity_linear, viscosity_quadratic: artificial bulk viscosity
+            ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (added to ``p`` in the
+            stress, never to the history ``rho_max``).  Defaults (0.5, 2.0): the wide flat
+            piston at 276 m/s then plateaus 4.5% (h = 1 mm) and 3.9% (h = 0.5 mm) below the
+            exact 575.9 MPa; with (0.3, 1.5) 5.5%, with (0.1, 1.0) 7% (overshoots latched in
+            ``rho_max`` and released along the steep unloading line).
+        contact_band: contact band in cells: a node takes part in contact where its SDF is at
+            most ``contact_band · h · max(n_z, 0)`` — ahead of surfaces that advance into the
+            soil, not beside the cylinder.  Without it (0) the face overruns the soil and the
+            1D piston stress is 20% low; with 1 cell it is within 5%.
+        apic: APIC transfers if True, else a PIC/FLIP blend with weight ``flip``.
+        flip: FLIP fraction when ``apic`` is False.
+        dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
+    """
+
+    nose: AbstractNose = eqx.field(static=True, default=FlatNose(0.01))
+    drive: AbstractDrive = eqx.field(static=True, default=ConstantVelocity())
+    cells_per_radius: int = eqx.field(static=True, default=10)
+    container_radius: float = eqx.field(static=True, default=0.04)
+    soil_depth: float = eqx.field(static=True, default=0.12)
+    headroom: float = eqx.field(static=True, default=0.02)
+    duration: float = eqx.field(static=True, default=150e-6)
+    output_interval: float = eqx.field(static=True, default=1e-6)
+    particles_per_cell: int = eqx.field(static=True, default=2)
+    dt: float | None = eqx.field(static=True, default=None)
+    max_velocity: float = eqx.field(static=True, default=300.0)
+    cfl: float = eqx.field(static=True, default=0.5)
+    viscosity_linear: float = eqx.field(static=True, default=0.5)
+    viscosity_quadratic: float = eqx.field(static=True, default=2.0)
+    contact_band: float = eqx.field(static=True, default=1.0)
+    apic: bool = eqx.field(static=True, default=True)
+    flip: float = eqx.field(static=True, default=0.95)
+    dtype: str = eqx.field(static=True, default="float64")
+
+    @property
+    def h(self) -> float:
+        """Grid spacing, m."""
+        return self.nose.radius / self.cells_per_radius
+
+    def validate(self, velocity=None) -> None:
+        """Raise ``ValueError`` (saying what to change) for an unusable configuration.
+
+        ``velocity`` (m/s, scalar or array) is checked too when it is concrete.
+        """
+        problems = []
+        R = self.nose.radius
+        if not (isinstance(self.cells_per_radius, (int, np.integer)) and self.cells_per_radius >= 1):
+            problems.append(f"cells_per_radius must be an integer >= 1 (got {self.cells_per_radius!r})")
+        if not (isinstance(self.particles_per_cell, (int, np.integer)) and self.particles_per_cell >= 1):
+            problems.append(f"particles_per_cell must be an integer >= 1 "
+                            f"(got {self.particles_per_cell!r})")
+        if problems:
+            raise ValueError("invalid SimConfig: " + "; ".join(problems))
+        h = self.h
+        if self.container_radius < R * (1 - 1e-9):
+            problems.append(f"nose radius {R:g} m is wider than container_radius "
+                            f"{self.container_radius:g} m; enlarge the container")
+        if not self.duration > 0 or not 0 < self.output_interval <= self.duration:
+            problems.append("need duration > 0 and 0 < output_interval <= duration "
+                            f"(got {self.duration:g} s, {self.output_interval:g} s)")
+        if self.headroom < 2 * h:
+            problems.append(f"headroom {self.headroom:g} m must be >= 2 cells ({2 * h:g} m)")
+        reach = self.max_velocity * self.duration + 4 * h
+        if self.soil_depth < reach:
+            problems.append(
+                f"soil_depth {self.soil_depth:g} m is too short: the body can reach "
+                f"{reach:g} m (max_velocity × duration + 4 cells); deepen the soil or shorten "
+                "the duration")
+        if not 0 < self.cfl <= 1:
+            problems.append(f"cfl must lie in (0, 1] (got {self.cfl:g})")
+        if self.viscosity_linear < 0 or self.viscosity_quadratic < 0:
+            problems.append("artificial-viscosity coefficients must be >= 0")
+        if not self.max_velocity > 0:
+            problems.append(f"max_velocity must be > 0 m/s (got {self.max_velocity:g})")
+        if self.dtype not in ("float64", "float32"):
+            problems.append(f"dtype must be 'float64' or 'float32' (got {self.dtype!r})")
+        if not problems and self.dt is not None:
+            with jax.ensure_compile_time_eval():
+                limit = cfl_time_step(self)
+            if not 0 < self.dt <= limit:
+                problems.append(f"dt = {self.dt:g} s is above the CFL limit {limit:g} s "
+                                f"(cfl {self.cfl:g}); use dt <= {limit:g} or dt=None")
+        if velocity is not None:
+            v = np.asarray(velocity, dtype=float)
+            if v.size and np.any(~(v > 0)):
+                problems.append(f"velocity must be > 0 m/s (got min {np.min(v):g}); the body "
+                                "moves into the soil along +z")
+            elif v.size and np.max(v) > self.max_velocity:
+                problems.append(f"velocity {np.max(v):g} m/s is above config.max_velocity "
+                                f"{self.max_velocity:g} m/s; raise max_velocity (smaller dt)")
+        if problems:
+            raise ValueError("invalid SimConfig: " + "; ".join(problems))
+
+
+# ----------------------------------------------------------------------------------------------
+# Derived static quantities
+# ----------------------------------------------------------------------------------------------
+
+def uniaxial_shock(velocity: float, params: soil.SandParams | None = None,
+                   strength: bool = True) -> tuple[float, float]:
+    """Exact uniaxial-strain shock for a piston at ``velocity`` (m/s), DESIGN.md §3.5 (numpy).
+
+    Returns ``(rho, sigma)``: shock density (kg/m³) and axial compressive stress (Pa), solving
+    ``sigma(rho) (1/rho0 - 1/rho) = U²`` with ``sigma = p + q`` and ``q`` integrated along the
+    loading path (elastic ``dq = 4/3 G dln rho`` capped at ``2/3 (2 alpha p + b)``); with
+    ``strength=False``, ``sigma = p``.
+    """
+    params = soil.SandParams() if params is None else params
+    rho0 = float(params.rho0)
+    top = 0.999 * float(soil.hugoniot_limit_density(params))
+    rho = np.linspace(rho0, top, 40001)
+    p = np.asarray(soil.loading_pressure(rho, params))
+    sigma = p.copy()
+    if strength:
+        cap = (2.0 / 3.0) * np.maximum(2 * float(params.alpha) * p + float(params.cohesion), 0.0)
+        dq = (4.0 / 3.0) * float(params.G) * np.diff(np.log(rho))
+        q = np.zeros_like(rho)
+        for k in range(1, len(rho)):
+            q[k] = min(q[k - 1] + dq[k - 1], cap[k])
+        sigma = p + q
+    g = sigma * (1.0 / rho0 - 1.0 / rho) - velocity**2
+    k = int(np.argmax(g > 0))
+    if k == 0:
+        raise ValueError(f"no shock state below the Hugoniot limit for velocity {velocity:g} m/s")
+    w = g[k] / (g[k] - g[k - 1])
+    return float(rho[k] - w * (rho[k] - rho[k - 1])), float(sigma[k] - w * (sigma[k] - sigma[k - 1]))
+
+
+def max_wave_speed(config: SimConfig) -> float:
+    """Static estimate of the fastest wave, m/s: the unloading P-wave speed of the default sand
+    just behind a piston shock at ``max_velocity`` (``c_u² + 4G/(3 rho)``).  The shock density
+    is taken without strength (it is then higher: a conservative estimate)."""
+    params = soil.SandParams()
+    rho_s, _ = uniaxial_shock(config.max_velocity, params, strength=False)
+    c = float(soil.sound_speed(rho_s * (1 - 1e-9), rho_s, params))
+    return math.sqrt(c**2 + 4.0 * float(params.G) / (3.0 * rho_s))
+
+
+def cfl_time_step(config: SimConfig) -> float:
+    """Largest stable step of the static estimate, ``cfl · h / (c_max + max_velocity)``, s."""
+    return config.cfl * config.h / (max_wave_speed(config) + config.max_velocity)
+
+
+class Layout(NamedTuple):
+    """Grid and time stepping derived from a :class:`SimConfig` (all static)."""
+
+    h: float  # grid spacing, m
+    n_r: int  # cells in r: nodes i = 0..n_r at r = i h, plus ghosts i = -1 (mirror), n_r + 1
+    n_z: int  # cells in z: nodes j = 0..n_z at z = z_lo + j h, plus ghosts j = -1, n_z + 1
+    z_lo: float  # top of the grid (z = -headroom), m
+    dt: float  # time step, s
+    steps_per_output: int
+    n_out: int
+    particles: np.ndarray  # initial particle positions (N, 2), m
+    particle_area: float  # r–z area of one particle, m²
+
+    @property
+    def rows(self) -> int:
+        """Node rows in r stored in grid arrays (i = 0..n_r + 1)."""
+        return self.n_r + 2
+
+    @property
+    def cols(self) -> int:
+        """Node columns in z stored (j = -1..n_z + 1, stored at j + 1)."""
+        return self.n_z + 3
+
+
+def layout(config: SimConfig) -> Layout:
+    """Derived static quantities (cached per configuration; safe to call while tracing)."""
+    with jax.ensure_compile_time_eval():
+        return _layout(config)
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(config: SimConfig) -> Layout:
+    h = config.h
+    n_r = int(round(config.container_radius / h))
+    n_soil = int(round(config.soil_depth / h))
+    n_head = int(math.ceil(config.headroom / h - 1e-9))
+    z_lo = -n_head * h
+    n_z = n_head + n_soil
+    if config.dt is None:
+        dt_max = cfl_time_step(config)
+    else:
+        dt_max = config.dt
+    steps_per_output = max(1, int(math.ceil(config.output_interval / dt_max - 1e-9)))
+    dt = config.output_interval / steps_per_output
+    n_out = max(1, int(round(config.duration / config.output_interval)))
+    ppc = config.particles_per_cell
+    # Particles at the Gauss-like centres of ppc × ppc sub-cells: never on r = 0.
+    frac = (np.arange(ppc) + 0.5) / ppc
+    rr = (np.arange(n_r)[:, None] + frac[None, :]).ravel() * h
+    zz = (np.arange(n_soil)[:, None] + frac[None, :]).ravel() * h
+    R, Z = np.meshgrid(rr, zz, indexing="ij")
+    particles = np.stack([R.ravel(), Z.ravel()], axis=-1)
+    return Layout(h=h, n_r=n_r, n_z=n_z, z_lo=z_lo, dt=dt, steps_per_output=steps_per_output,
+                  n_out=n_out, particles=particles, particle_area=(h / ppc) ** 2)

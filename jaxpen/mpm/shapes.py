@@ -1,0 +1,37 @@
+"""Quadratic B-spline weights on the (r, z) grid (3 nodes per axis per particle)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..config import Layout
+
+
+def _weights(x):
+    """Weights and d/dx (per unit spacing) of the 3 nodes from ``floor(x - 1/2)``."""
+    base = jnp.floor(x - 0.5)
+    f = x - base
+    w = jnp.stack([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2], axis=-1)
+    dw = jnp.stack([f - 1.5, -2.0 * (f - 1.0), f - 0.5], axis=-1)
+    return base, w, dw
+
+
+def stencil(x: Float[Array, "N 2"], lay: Layout):
+    """Separable stencil of each particle.
+
+    Returns a dict with
+        ``base``: flat index of the particle's first node (r index ``br`` from -1, z index
+        ``bz`` from -1) in the base array of :mod:`.transfers`, int (N,);
+        ``wr``, ``wz``: 1D weights of the nodes ``br + a``, ``bz + b`` (a, b = 0, 1, 2), (N, 3);
+        ``dwr``, ``dwz``: their derivatives, 1/m, (N, 3);
+        ``dxr``, ``dxz``: node minus particle coordinate, m (the mirror node at r = -h), (N, 3).
+    """
+    h = lay.h
+    br, wr, dwr = _weights(x[:, 0] / h)
+    bz, wz, dwz = _weights((x[:, 1] - lay.z_lo) / h)
+    k = jnp.arange(3, dtype=x.dtype)
+    base = (br.astype(jnp.int32) + 1) * (lay.n_z + 1) + (bz.astype(jnp.int32) + 1)
+    return dict(base=base, wr=wr, wz=wz, dwr=dwr / h, dwz=dwz / h,
+                dxr=(br[:, None] + k) * h - x[:, :1],
+                dxz=(lay.z_lo + (bz[:, None] + k) * h) - x[:, 1:])

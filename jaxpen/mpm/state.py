@@ -1,0 +1,80 @@
+"""Pytrees carried by the time loop: particles, the whole state, and the dynamic inputs."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .. import soil
+from ..config import SimConfig, layout
+
+
+class Dynamic(eqx.Module):
+    """Traced inputs of a run: soil constants and the Coulomb friction coefficient."""
+
+    params: soil.SandParams
+    friction: Float[Array, ""]
+
+
+class Particles(eqx.Module):
+    """Material points (N of them); masses and volumes are per radian.
+
+    Attributes:
+        x: positions (r, z), m, shape (N, 2).
+        v: velocities (v_r, v_z), m/s, shape (N, 2).
+        C: APIC affine velocity matrix ``C[i, j] ~ dv_i/dx_j``, 1/s, shape (N, 2, 2).
+        mass: per-radian mass ``rho0 A_p r_p``, kg/rad, shape (N,).
+        rho: density, kg/m³, shape (N,).
+        rho_max: largest density reached (history of the unloading law), kg/m³, shape (N,).
+        p_max, slope_max: loading curve ``f(rho_max)`` (Pa) and ``f'(rho_max)`` (m²/s²),
+            carried so that the curve is evaluated once per step, shape (N,).
+        s: deviator (s_rr, s_zz, s_thth, s_rz), Pa, shape (N, 4).
+        p: pressure including the artificial viscosity, Pa, shape (N,).
+    """
+
+    x: Float[Array, "N 2"]
+    v: Float[Array, "N 2"]
+    C: Float[Array, "N 2 2"]
+    mass: Float[Array, " N"]
+    rho: Float[Array, " N"]
+    rho_max: Float[Array, " N"]
+    p_max: Float[Array, " N"]
+    slope_max: Float[Array, " N"]
+    s: Float[Array, "N 4"]
+    p: Float[Array, " N"]
+
+
+class State(eqx.Module):
+    """Everything the step function carries.
+
+    ``force``, ``cfl`` and ``grid_mass`` are the last step's diagnostics (N, dimensionless,
+    kg over the full circle), read by the time loop.
+    """
+
+    particles: Particles
+    drive: eqx.Module
+    step: Int[Array, ""]
+    force: Float[Array, ""]
+    cfl: Float[Array, ""]
+    grid_mass: Float[Array, ""]
+
+
+def init_state(config: SimConfig, params: soil.SandParams, velocity) -> State:
+    """Soil at rest filling ``0 <= z <= soil_depth``, the tip on the free surface."""
+    lay = layout(config)
+    dtype = jnp.dtype(config.dtype)
+    x = jnp.asarray(lay.particles, dtype)
+    n = x.shape[0]
+    rho0 = jnp.asarray(params.rho0, dtype)
+    mass = rho0 * lay.particle_area * x[:, 0]
+    zeros = jnp.zeros((n,), dtype)
+    particles = Particles(
+        x=x, v=jnp.zeros((n, 2), dtype), C=jnp.zeros((n, 2, 2), dtype), mass=mass,
+        rho=zeros + rho0, rho_max=zeros + rho0, p_max=zeros, slope_max=zeros, s=jnp.zeros((n, 4), dtype), p=zeros)
+    velocity = jnp.asarray(velocity, dtype)
+    zero = jnp.zeros((), dtype)
+    return State(particles=particles, drive=config.drive.init(velocity, zero),
+                 step=jnp.zeros((), jnp.int32), force=zero, cfl=zero,
+                 grid_mass=2 * np.pi * jnp.sum(mass))

@@ -1,0 +1,173 @@
+"""The one pure step function of the axisymmetric MPM (USL, APIC or PIC/FLIP).
+
+Per step: particle-to-grid (mass, momentum, internal force: one scatter), grid update with
+slip walls and the axis condition, rigid-body contact, grid-to-particle (velocity, velocity
+gradient, hoop rate), then the soil update at the particles (density, history, pressure,
+deviator, artificial viscosity) and the drive.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import soil
+from ..config import SimConfig, layout
+from .contact import rigid_contact
+from .shapes import stencil
+from .transfers import g2p, p2g
+from .state import Dynamic, State
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _soil_pressure(rho, rho_max_old, p_max_old, slope_max_old, params):
+    """Pressure (Pa) and dp/drho (m²/s²) on the current branch, and the new history.
+
+    Same law as :func:`jaxpen.soil.pressure` (loading curve where ``rho >= rho_max``, else the
+    relief line from ``rho_max``), but the loading curve at ``rho_max`` is carried in the state
+    instead of being re-evaluated: the curve is then evaluated once per particle and step,
+    which halves the cost of the soil model (its Bézier root solve dominates the step).
+    """
+    loading_fn = getattr(soil, "_loading", None)
+    if loading_fn is not None:
+        p_load, s_load = loading_fn(rho, params)
+    else:  # pragma: no cover - public, twice as costly
+        p_load, s_load = soil.loading_pressure(rho, params), soil.loading_slope(rho, params)
+    loading = rho >= rho_max_old
+    rho_max = jnp.where(loading, rho, rho_max_old)
+    p_max = jnp.where(loading, p_load, p_max_old)
+    slope_max = jnp.where(loading, s_load, slope_max_old)
+    p_un, s_un = soil.two_segment_unloading(rho, rho_max, p_max, slope_max, params)
+    p = jnp.where(loading, p_load, p_un)
+    slope = jnp.where(loading, s_load, s_un)
+    return p, slope, rho_max, p_max, slope_max
+
+
+def _safe_sqrt(x):
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _grid_constants(config: SimConfig, dtype):
+    lay = layout(config)
+    i = np.arange(lay.rows)[:, None]
+    c = np.arange(lay.cols)[None, :]
+    r = np.broadcast_to(i * lay.h, (lay.rows, lay.cols)).ravel()
+    z = np.broadcast_to(lay.z_lo + (c - 1) * lay.h, (lay.rows, lay.cols)).ravel()
+    fix_r = np.broadcast_to((i == 0) | (i >= lay.n_r), (lay.rows, lay.cols)).ravel()
+    fix_z = np.broadcast_to(c - 1 >= lay.n_z, (lay.rows, lay.cols)).ravel()
+    return (jnp.asarray(r, dtype), jnp.asarray(z, dtype), jnp.asarray(fix_r), jnp.asarray(fix_z))
+
+
+def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
+    """Advance the state by one time step ``layout(config).dt``."""
+    lay = layout(config)
+    h, dt = lay.h, lay.dt
+    params = dynamic.params
+    P = state.particles
+    dtype = P.x.dtype
+    node_r, node_z, fix_r, fix_z = _grid_constants(config, dtype)
+    n_nodes = lay.rows * lay.cols
+
+    # --- particle to grid ------------------------------------------------------------------
+    st = stencil(P.x, lay)
+    base = st["base"]
+    outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731  (N, 3, 3)
+    w = outer(st["wr"], st["wz"])
+    dNr = outer(st["dwr"], st["wz"])
+    dNz = outer(st["wr"], st["dwz"])
+    r_p = P.x[:, 0, None, None]
+    vol = (P.mass / P.rho)[:, None, None]
+    srr, szz, stt, srz = (P.s[:, k, None, None] for k in range(4))
+    p = P.p[:, None, None]
+    f_r = -vol * ((srr - p) * dNr + srz * dNz + (stt - p) * w / r_p)
+    f_z = -vol * (srz * dNr + (szz - p) * dNz)
+    m = P.mass[:, None, None] * w
+    vr_p, vz_p = P.v[:, 0, None, None], P.v[:, 1, None, None]
+    if config.apic:
+        C = P.C
+        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
+        vr_p = vr_p + C[:, 0, 0, None, None] * dxr + C[:, 0, 1, None, None] * dxz
+        vz_p = vz_p + C[:, 1, 0, None, None] * dxr + C[:, 1, 1, None, None] * dxz
+    upd = jnp.stack([m, m * vr_p, m * vz_p, f_r, f_z], axis=-1)
+    grid = p2g(lay, base, upd, jnp.asarray([1.0, -1.0, 1.0, -1.0, 1.0], dtype)).reshape(n_nodes, 5)
+    g_m = grid[:, 0]
+
+    # --- grid update -----------------------------------------------------------------------
+    # Empty nodes (a node mass ~ rho h^2 r ~ 1e3 h^3 kg/rad; this floor is 1e-12 of it).
+    active = g_m > 1e-9 * h**3
+    inv_m = jnp.where(active, 1.0 / jnp.where(active, g_m, 1.0), 0.0)
+    v_r = (grid[:, 1] + dt * grid[:, 3]) * inv_m
+    v_z = (grid[:, 2] + dt * grid[:, 4]) * inv_m
+    v_r = jnp.where(fix_r, 0.0, v_r)
+    v_z = jnp.where(fix_z, 0.0, v_z)
+
+    # --- contact ---------------------------------------------------------------------------
+    drive = config.drive
+    z_tip = drive.position(state.drive)
+    V = drive.velocity(state.drive)
+    vc_r, vc_z = rigid_contact(v_r, v_z, active, node_r, node_z, config.nose, z_tip, V,
+                               dynamic.friction, config.contact_band * h)
+    vc_r = jnp.where(fix_r, 0.0, vc_r)
+    vc_z = jnp.where(fix_z, 0.0, vc_z)
+    # Momentum the body gave the soil, axial, full circle -> resistance on the body.
+    force = _TWO_PI * jnp.sum(g_m * (vc_z - v_z)) / dt
+
+    # --- grid to particle ------------------------------------------------------------------
+    fields = [vc_r, vc_z]
+    signs = [-1.0, 1.0]
+    if not config.apic:
+        fields += [jnp.where(fix_r, 0.0, grid[:, 1] * inv_m), grid[:, 2] * inv_m]
+        signs += [-1.0, 1.0]
+    nodal = jnp.stack(fields, axis=-1).reshape(lay.rows, lay.cols, len(fields))
+    g = g2p(lay, base, nodal, jnp.asarray(signs, dtype))
+    g_vr, g_vz = g[..., 0], g[..., 1]
+    sum2 = lambda a: jnp.sum(a, axis=(1, 2))  # noqa: E731
+    v_pic = jnp.stack([sum2(w * g_vr), sum2(w * g_vz)], axis=-1)
+    L = jnp.stack([
+        jnp.stack([sum2(g_vr * dNr), sum2(g_vr * dNz)], -1),
+        jnp.stack([sum2(g_vz * dNr), sum2(g_vz * dNz)], -1),
+    ], axis=-2)
+    hoop = v_pic[:, 0] / P.x[:, 0]
+    if config.apic:
+        kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
+        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
+        C_new = kinv * jnp.stack([
+            jnp.stack([sum2(w * g_vr * dxr), sum2(w * g_vr * dxz)], -1),
+            jnp.stack([sum2(w * g_vz * dxr), sum2(w * g_vz * dxz)], -1),
+        ], axis=-2)
+        v_new = v_pic
+    else:
+        dv = v_pic - jnp.stack([sum2(w * g[..., 2]), sum2(w * g[..., 3])], axis=-1)
+        v_new = config.flip * (P.v + dv) + (1.0 - config.flip) * v_pic
+        C_new = P.C
+    x_new = P.x + dt * v_pic
+    r_max = lay.n_r * h
+    x_new = jnp.stack([jnp.clip(x_new[:, 0], 0.05 * h / config.particles_per_cell, r_max),
+                       jnp.clip(x_new[:, 1], lay.z_lo, lay.z_lo + lay.n_z * h)], axis=-1)
+
+    # --- soil update -----------------------------------------------------------------------
+    tr_d = L[:, 0, 0] + L[:, 1, 1] + hoop
+    rho = P.rho * jnp.exp(-dt * tr_d)
+    # Materialise the inputs of the soil model: without the barrier XLA fuses (and recomputes)
+    # the whole gather/reduction chain into each of the Bézier Newton iterations.
+    rho, L, hoop = jax.lax.optimization_barrier((rho, L, hoop))
+    p_new, slope, rho_max, p_max, slope_max = _soil_pressure(rho, P.rho_max, P.p_max,
+                                                             P.slope_max, params)
+    s_new = soil.deviator_update(P.s, L, hoop, dt, params, p=p_new)
+    c = _safe_sqrt(slope + 4.0 * params.G / (3.0 * rho))
+    compress = tr_d < 0
+    q = jnp.where(compress, rho * h * (config.viscosity_linear * c * (-tr_d)
+                                       + config.viscosity_quadratic * h * tr_d**2), 0.0)
+    speed = jax.lax.stop_gradient(c + _safe_sqrt(jnp.sum(v_new**2, axis=-1)))
+    cfl = jnp.max(speed) * dt / h
+
+    particles = eqx.tree_at(
+        lambda t: (t.x, t.v, t.C, t.rho, t.rho_max, t.p_max, t.slope_max, t.s, t.p), P,
+        (x_new, v_new, C_new, rho, rho_max, p_max, slope_max, s_new, p_new + q))
+    return State(particles=particles, drive=drive.advance(state.drive, force, dt),
+                 step=state.step + 1, force=force, cfl=cfl,
+                 grid_mass=_TWO_PI * jnp.sum(g_m))

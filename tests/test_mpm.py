@@ -1,0 +1,159 @@
+"""The axisymmetric MPM solver: verification (DESIGN.md §9.3) on small, fast cases."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference, with_field
+
+import jaxpen
+
+PARAMS = jaxpen.SandParams()
+
+# A tiny case: a 5 mm flat rod, 3 cells per radius, 6 µs (about 30 steps, 432 particles).
+TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,
+                        container_radius=0.015, soil_depth=0.02, headroom=0.004,
+                        duration=6e-6, output_interval=1e-6)
+
+
+def _exact_piston_stress(velocity):
+    try:
+        from jaxpen.analytic import piston_shock
+        return float(piston_shock(velocity, PARAMS).stress)
+    except (ImportError, AttributeError):
+        from jaxpen.config import uniaxial_shock
+        return uniaxial_shock(velocity, PARAMS)[1]
+
+
+def test_piston_plateau_matches_exact_shock():
+    """A flat piston as wide as the container (uniaxial strain), h = 1 mm as at 10 cells per
+    radius of the 20 mm rod: the mean face stress over the plateau is the exact shock stress."""
+    R = 0.004
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=4,
+                           soil_depth=0.05, headroom=0.004, duration=30e-6, output_interval=1e-6,
+                           cfl=0.4)  # the soil densifying against the face stiffens it
+    res = jaxpen.simulate(cfg, PARAMS, 276.0).check()
+    stress = np.asarray(res.force) / (np.pi * R**2)
+    t = np.asarray(res.t)
+    plateau = stress[(t > 10e-6)].mean()
+    exact = _exact_piston_stress(276.0)
+    np.testing.assert_allclose(exact, 575.9e6, rtol=1e-3)
+    assert abs(plateau / exact - 1) < 0.05, (plateau, exact)
+
+
+def test_mass_and_momentum_balance():
+    res = jaxpen.simulate(TINY, PARAMS, 276.0).check()
+    mass = np.asarray(res.total_mass)
+    m0 = float(2 * np.pi * PARAMS.rho0 * 0.015**2 / 2 * 0.02)  # rho0 × container volume
+    np.testing.assert_allclose(mass, m0, rtol=1e-12)
+    # Soil axial momentum = impulse of the body on the soil (no wall reached yet: the side walls
+    # take radial impulse only and the shock is still far from the bottom).
+    impulse = np.cumsum(np.asarray(res.force)) * TINY.output_interval
+    momentum = np.asarray(res.soil_momentum)
+    np.testing.assert_allclose(momentum, impulse, rtol=1e-2)
+    assert abs(momentum[-1] / impulse[-1] - 1) < 1e-4
+
+
+def test_vmap_over_velocity_equals_loop():
+    vs = jnp.array([150.0, 220.0, 276.0])
+    batched = jax.vmap(lambda v: jaxpen.simulate(TINY, PARAMS, v).force)(vs)
+    for k, v in enumerate(vs):
+        single = jaxpen.simulate(TINY, PARAMS, float(v)).force
+        np.testing.assert_allclose(batched[k], single, rtol=1e-10, atol=1e-6)
+
+
+def test_vmap_over_params():
+    Ms = jnp.array([1.5e9, 2.1e9])
+    batch = jax.vmap(lambda m: jaxpen.simulate(TINY, with_field(PARAMS, "M", m), 276.0).force)(Ms)
+    single = jaxpen.simulate(TINY, PARAMS.replace(M=1.5e9), 276.0).force
+    np.testing.assert_allclose(batch[0], single, rtol=1e-10, atol=1e-6)
+
+
+def _mean_force(params, friction=0.0):
+    res = jaxpen.simulate(TINY, params, 276.0, friction)
+    return jnp.mean(res.force[2:])
+
+
+def test_jvp_and_grad_match_finite_differences():
+    """Forward mode (jacfwd = batched jvp) and reverse mode (checkpointed grad) of the mean
+    force over a window, against central differences, for each calibrated constant."""
+    jac = jax.jacfwd(_mean_force)(PARAMS)
+    grads = jax.grad(_mean_force)(PARAMS)
+    assert np.all(np.isfinite(jax.tree_util.tree_leaves(jac)))
+    assert np.all(np.isfinite(jax.tree_util.tree_leaves(grads)))
+    for name in ["M", "n", "A", "B", "G", "alpha"]:
+        x0 = float(getattr(PARAMS, name))
+        fd = float(central_difference(lambda x: _mean_force(with_field(PARAMS, name, x)), x0,
+                                      rel_step=1e-5))
+        assert abs(fd) > 0, name
+        np.testing.assert_allclose(float(getattr(jac, name)), fd, rtol=1e-3, err_msg=name)
+        np.testing.assert_allclose(float(getattr(grads, name)), fd, rtol=1e-3, err_msg=name)
+
+
+def test_grad_wrt_friction_finite_and_matches_fd():
+    cfg = dataclasses.replace(TINY, nose=jaxpen.Cone(0.005, 30.0))
+    f = lambda k: jnp.mean(jaxpen.simulate(cfg, PARAMS, 276.0, k).force[2:])  # noqa: E731
+    for k0 in (0.0, 0.3):
+        g = float(jax.grad(f)(jnp.asarray(k0)))
+        assert np.isfinite(g)
+    fd = float(central_difference(f, 0.3, abs_step=1e-4))
+    np.testing.assert_allclose(g, fd, rtol=0.02, atol=1e-3 * abs(float(f(0.3))))
+
+
+def test_free_flight_work_equals_kinetic_energy_loss():
+    mass = 0.01
+    cfg = dataclasses.replace(TINY, drive=jaxpen.FreeFlight(mass))
+    v0 = 276.0
+    res = jaxpen.simulate(cfg, PARAMS, v0).check()
+    v = np.concatenate([[v0], np.asarray(res.velocity)])
+    assert v[-1] < v0 - 5.0  # it decelerates noticeably
+    work = np.sum(np.asarray(res.force) * 0.5 * (v[1:] + v[:-1])) * cfg.output_interval
+    loss = 0.5 * mass * (v0**2 - v[-1] ** 2)
+    np.testing.assert_allclose(work, loss, rtol=1e-9)  # exact for symplectic Euler
+    # depth is the integral of the velocity
+    assert np.all(np.diff(np.asarray(res.depth)) > 0)
+
+
+@pytest.mark.parametrize("nose", [jaxpen.FlatNose(0.005), jaxpen.Hemisphere(0.005),
+                                  jaxpen.Cone(0.005, 30.0)], ids=lambda n: type(n).__name__)
+def test_noses_run_stably(nose):
+    cfg = jaxpen.SimConfig(nose=nose, cells_per_radius=3, container_radius=0.015,
+                           soil_depth=0.03, headroom=0.01, duration=30e-6, output_interval=2e-6)
+    res = jaxpen.simulate(cfg, PARAMS, 276.0, 0.2).check()
+    assert not bool(res.unstable.any())
+    assert float(res.max_cfl.max()) < 1.0
+    f = np.asarray(res.force)
+    assert np.all(np.isfinite(f)) and f[-5:].mean() > 0
+
+
+def test_bad_inputs_raise_before_running():
+    with pytest.raises(ValueError, match="velocity must be > 0"):
+        jaxpen.simulate(TINY, PARAMS, -10.0)
+    with pytest.raises(ValueError, match="max_velocity"):
+        jaxpen.simulate(TINY, PARAMS, 500.0)
+    with pytest.raises(ValueError, match="wider than container"):
+        jaxpen.simulate(dataclasses.replace(TINY, container_radius=0.003), PARAMS, 200.0)
+    with pytest.raises(ValueError, match="soil_depth"):
+        jaxpen.simulate(dataclasses.replace(TINY, duration=1e-3), PARAMS, 200.0)
+    with pytest.raises(ValueError, match="CFL limit"):
+        jaxpen.simulate(dataclasses.replace(TINY, dt=1e-5), PARAMS, 200.0)
+    with pytest.raises(ValueError, match="cells_per_radius"):
+        jaxpen.simulate(dataclasses.replace(TINY, cells_per_radius=0), PARAMS, 200.0)
+
+
+def test_unstable_flag_raises_in_check():
+    res = jaxpen.simulate(TINY, PARAMS, 200.0)
+    assert not bool(res.unstable.any()) and float(res.max_cfl.max()) < 1.0
+    bad = eqx.tree_at(lambda r: r.unstable, res, res.unstable.at[-1].set(True))
+    with pytest.raises(jaxpen.UnstableRunError, match="unstable"):
+        bad.check()
+
+
+def test_config_is_static_and_recompiles_only_on_change():
+    a = jaxpen.SimConfig()
+    b = jaxpen.SimConfig()
+    assert a == b and hash(a) == hash(b)
+    assert dataclasses.replace(a, cells_per_radius=8) != a
