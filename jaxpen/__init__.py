@@ -1,16 +1,29 @@
-"""jaxpen — differentiable penetration of bodies of revolution into sand (Grigoryan's model)."""
+"""jaxpen — differentiable penetration of bodies of revolution into sand (Grigoryan's model).
 
-from . import soil
-from .soil import SandParams
+The public API; everything else lives in private or topical modules:
+
+* soil model: :class:`SandParams`, :mod:`jaxpen.soil`;
+* the 2D axisymmetric MPM solver: :class:`SimConfig`, noses, drives, :func:`simulate`,
+  :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
+* force signals: :mod:`jaxpen.signals`; analytic relations and the exact shock:
+  :mod:`jaxpen.analytic`; the 1D verification column: :mod:`jaxpen.column`;
+* scale-out: :func:`sharded_vmap`; ParaView output: :mod:`jaxpen.vtk`; figures:
+  :mod:`jaxpen.plots`.
+"""
+
+from . import analytic, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import SimConfig
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
+from .rod import MeasuringRod, RodProperties
+from .sharding import sharded_vmap
 from .simulation import Result, UnstableRunError, simulate
+from .soil import SandParams
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
-    "SimConfig", "AbstractDrive", "ConstantVelocity", "FreeFlight",
-    "Result", "UnstableRunError", "simulate",
-    "SandParams", "soil",
+    "SimConfig", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
+    "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
+    "SandParams", "soil", "analytic", "problems", "signals",
 ]
 __version__ = "0.1.0"

@@ -64,6 +64,204 @@ assert float(c_load[-1]) > float(c_load[0])'''),
 ]
 
 
+SIM_SETUP = SETUP + """
+import jaxpen
+from jaxpen import SandParams, analytic, problems, signals
+params = SandParams()
+# smoke: a few cells per radius and a short window, so CI checks that the notebook runs;
+# full: the resolution of the figures in docs/figures/.
+CPR = 3 if SMOKE else 10
+DURATION = 30e-6 if SMOKE else 150e-6
+"""
+
+NOTEBOOKS["02_flat_rod"] = [
+    new_markdown_cell("# 02 — Flat-ended rod (the paper's Figs. 2 and 3)\n\n"
+                      "Inverse experiment: a container of sand hits the 20 mm rod at 276 m/s. "
+                      "Rigid nose, the elastic steel rod (yield 1.8 GPa) and the soft rod "
+                      "(0.3 GPa). Then peak and quasi-steady force against velocity with the "
+                      "paper's (3.1) and the exact uniaxial piston-shock force."),
+    new_code_cell(SIM_SETUP),
+    new_code_cell("""\
+runs = {}
+for label, rod in (("rigid", None), ("steel rod", "steel"), ("0.3 GPa rod", "soft")):
+    cfg = problems.inverse_experiment("flat", rod=rod, cells_per_radius=CPR, duration=DURATION)
+    runs[label] = jaxpen.simulate(cfg, params, 276.0).check()
+fig, ax = plt.subplots(figsize=(7, 4))
+for (label, r), c in zip(runs.items(), ("k", "C0", "C3")):
+    ax.plot(r.t * 1e6, signals.filtered(r) / 1e3, c, label=f"{label}: contact force")
+    if r.rod_force is not None:
+        ax.plot(r.t * 1e6, r.rod_force / 1e3, c + "--", lw=1, label=f"{label}: rod gauge")
+ax.set_xlabel("t (µs)"); ax.set_ylabel("force (kN)"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+save(fig, "fig2_flat_rod_force.png")
+for label, r in runs.items():
+    print(f"{label:12s} peak {float(signals.peak_force(r)) / 1e3:7.1f} kN, "
+          f"quasi-steady {float(signals.quasi_steady_force(r)) / 1e3:7.1f} kN")"""),
+    new_code_cell("""\
+velocities = jnp.array([100.0, 200.0, 300.0] if SMOKE else [100.0, 200.0, 300.0, 400.0, 500.0, 600.0])
+cfg = problems.inverse_experiment("flat", cells_per_radius=CPR, duration=DURATION,
+                                  max_velocity=float(velocities.max()),
+                                  soil_depth=0.12 if SMOKE else 0.14)
+batch = jax.vmap(lambda v: jaxpen.simulate(cfg, params, v))(velocities)
+assert not bool(batch.unstable.any())
+peak = jax.vmap(signals.peak_force)(batch)
+qs = jax.vmap(signals.quasi_steady_force)(batch)
+vv = jnp.linspace(100.0, float(velocities.max()), 50)
+fig, ax = plt.subplots(figsize=(7, 4))
+ax.plot(velocities, peak / 1e3, "ko-", label="MPM peak")
+ax.plot(velocities, qs / 1e3, "ks--", label="MPM quasi-steady")
+ax.plot(vv, analytic.quasi_steady_force(vv, "flat", params, radius=0.01) / 1e3, "C0-",
+        label="(3.1), Cx = 1")
+ax.plot(vv, jax.vmap(lambda v: analytic.piston_shock(v, params).stress)(vv) * np.pi * 1e-4 / 1e3,
+        "C3-.", label="piston shock σ·S")
+ax.set_xlabel("V (m/s)"); ax.set_ylabel("force (kN)"); ax.grid(alpha=0.3); ax.legend()
+save(fig, "fig3_flat_rod_velocity.png")"""),
+]
+
+NOTEBOOKS["03_hemisphere"] = [
+    new_markdown_cell("# 03 — Hemispherical nose (the paper's Fig. 4)\n\n"
+                      "Peak and quasi-steady force against velocity, with the paper's sand, "
+                      "with shear-free sand (G = 0, α = 0), and with Coulomb friction 0.3."),
+    new_code_cell(SIM_SETUP),
+    new_code_cell("""\
+velocities = jnp.array([150.0, 300.0] if SMOKE else [150.0, 200.0, 250.0, 300.0, 350.0, 400.0])
+cfg = problems.inverse_experiment("hemisphere", cells_per_radius=CPR, duration=DURATION,
+                                  max_velocity=float(velocities.max()))
+cases = {"paper's sand": (params, 0.0),
+         "shear-free (G = 0, α = 0)": (params.replace(G=0.0, alpha=0.0), 0.0),
+         "friction 0.3": (params, 0.3)}
+table = {}
+for label, (q, k) in cases.items():
+    batch = jax.vmap(lambda v: jaxpen.simulate(cfg, q, v, k))(velocities)
+    assert not bool(batch.unstable.any()), label
+    table[label] = (jax.vmap(signals.peak_force)(batch), jax.vmap(signals.quasi_steady_force)(batch))
+fig, ax = plt.subplots(figsize=(7, 4))
+for (label, (pk, qs)), c in zip(table.items(), ("k", "C0", "C3")):
+    ax.plot(velocities, pk / 1e3, c + "o-", label=f"peak, {label}")
+    ax.plot(velocities, qs / 1e3, c + "s--", label=f"quasi-steady, {label}")
+vv = jnp.linspace(float(velocities.min()), float(velocities.max()), 50)
+ax.plot(vv, analytic.quasi_steady_force(vv, "hemisphere", params, radius=0.01) / 1e3, "g-",
+        label="(3.1), Cx = 1")
+ax.set_xlabel("V (m/s)"); ax.set_ylabel("force (kN)"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
+save(fig, "fig4_hemisphere.png")
+ratio = table["shear-free (G = 0, α = 0)"][1] / table["paper's sand"][1]
+print("shear-free / paper's sand, quasi-steady:", np.round(np.asarray(ratio), 3))"""),
+]
+
+NOTEBOOKS["04_cone"] = [
+    new_markdown_cell("# 04 — Conical nose (the paper's Figs. 6–9)\n\n"
+                      "The 2β = 60° cone (half-angle 30°) at 225 m/s, constant rate and 44 g free "
+                      "flight; contact pressure along the generatrix at 2t* for c0 = 200 and "
+                      "2000 m/s; Cx against velocity with both analytic methods; 60° and 100° "
+                      "cones."),
+    new_code_cell(SIM_SETUP),
+    new_code_cell("""\
+R, beta = 0.01, 30.0
+H = R / np.tan(np.radians(beta))          # cone length
+t_star = H / 225.0
+dur = min(DURATION, 2.2 * t_star) if SMOKE else max(DURATION, 2.2 * t_star)
+runs = {}
+for c0 in (200.0, 2000.0):
+    for label, maker in (("constant", lambda: problems.constant_rate("cone", cells_per_radius=CPR, duration=dur)),
+                         ("44 g", lambda: problems.free_flight("cone", 0.044, cells_per_radius=CPR, duration=dur))):
+        runs[(c0, label)] = jaxpen.simulate(maker(), params.replace(c0=c0), 225.0, 0.3).check()
+fig, ax = plt.subplots(figsize=(7, 4))
+for (c0, label), r in runs.items():
+    ax.plot(r.t / t_star, signals.filtered(r) / (0.5 * 1760 * 225.0**2 * np.pi * R**2),
+            "-" if c0 == 200 else "--", label=f"{label}, c0 = {c0:g} m/s")
+ax.set_xlabel("t / t*"); ax.set_ylabel("F / (½ρ0V²πR²)"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+save(fig, "fig8_cone_force_time.png")"""),
+    new_code_cell("""\
+r = runs[(200.0, "constant")]
+if r.contact_pressure is not None:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (c0, label), res in runs.items():
+        cp = res.contact_pressure
+        k = int(np.argmin(np.abs(np.asarray(res.t) - min(2 * t_star, float(res.t[-1])))))
+        ax.plot(cp.distance / H, cp.pressure[k] / (0.5 * 1760 * 225.0**2),
+                "-" if c0 == 200 else "--", label=f"{label}, c0 = {c0:g} m/s")
+    ax.set_xlabel("distance from the vertex along the axis / H"); ax.set_ylabel("p / (½ρ0V²)")
+    ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    save(fig, "fig6_cone_contact_pressure.png")"""),
+    new_code_cell("""\
+velocities = jnp.array([150.0, 300.0] if SMOKE else [100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0])
+fig, ax = plt.subplots(figsize=(7, 4))
+vv = jnp.linspace(100.0, 400.0, 40)
+for half_angle, style in ((30.0, "-"), (50.0, "--")):
+    L = R / np.tan(np.radians(half_angle))
+    cfg = problems.constant_rate("cone", half_angle_deg=half_angle, cells_per_radius=CPR,
+                                 duration=DURATION if SMOKE else max(DURATION, 1.2 * (L + 4 * R) / 100.0),
+                                 max_velocity=float(velocities.max()))
+    batch = jax.vmap(lambda v: jaxpen.simulate(cfg, params, v, 0.3))(velocities)
+    assert not bool(batch.unstable.any())
+    cx = jax.vmap(lambda res: signals.window_mean(res, signals.drag_coefficient(res, width=2e-6)))(batch)
+    ax.plot(velocities, cx, "ko" + style, label=f"MPM, 2β = {2 * half_angle:g}°")
+    for method, c in (("seed", "C0"), ("refined", "C3")):
+        ax.plot(vv, analytic.cone_drag_coefficient(vv, half_angle, params, method=method),
+                c + style, label=f"{method}, 2β = {2 * half_angle:g}°")
+ax.set_xlabel("V (m/s)"); ax.set_ylabel("Cx"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
+save(fig, "fig7_9_cone_cx.png")"""),
+]
+
+NOTEBOOKS["05_calibration"] = [
+    new_markdown_cell("# 05 — Calibration: the twin experiment, and your own data\n\n"
+                      "The bundled `twin.csv` is SYNTHETIC (made by `scripts/make_twin_data.py` "
+                      "with the paper's constants and noise from a fixed seed) — not "
+                      "measurements. The fit starts 30% off the true constants."),
+    new_code_cell(SETUP),
+    new_code_cell("""\
+import calibrate
+from jaxpen import SandParams
+tests = calibrate.load_tests(calibrate.data_path("twin.csv"))
+true = SandParams()
+free = ("M", "n", "A", "B", "G", "alpha")
+start = {k: float(getattr(true, k)) * (1.3 if i % 2 == 0 else 0.7) for i, k in enumerate(free)}
+result = calibrate.fit(tests, model="analytic", free=free, start=start, max_iter=10 if SMOKE else 60,
+                       progress=False)
+for k in free:
+    print(f"{k:6s} true {float(getattr(true, k)):12.5g}  start {start[k]:12.5g}  "
+          f"fitted {result.params[k]:12.5g} ± {result.stderr[k]:.2g}")"""),
+    new_markdown_cell("To fit your own tests, copy `calibrate/data/template.csv`, fill in one row "
+                      "per measured quantity (SI units), then run\n\n"
+                      "```\njaxpen-calibrate my_tests.csv --free M,n,A,B,G,alpha --model analytic --out fit/\n"
+                      "jaxpen-calibrate my_tests.csv --free M,n,A,B,G,alpha --model mpm --resolution 6 --out fit/\n```"),
+]
+
+NOTEBOOKS["06_sensitivity"] = [
+    new_markdown_cell("# 06 — Sensitivity: what each test constrains\n\n"
+                      "Relative sensitivities θ ∂F/∂θ / F of the peak and quasi-steady forces to "
+                      "the six constants, against velocity, from `jax.jacfwd` through the MPM "
+                      "solver."),
+    new_code_cell(SIM_SETUP),
+    new_code_cell("""\
+import equinox as eqx
+names = ("M", "n", "A", "B", "G", "alpha")
+velocities = [150.0, 300.0] if SMOKE else [100.0, 200.0, 300.0, 400.0]
+def forces(theta, v, cfg):
+    q = eqx.tree_at(lambda p: [getattr(p, k) for k in names], params, list(theta))
+    r = jaxpen.simulate(cfg, q, v)
+    return jnp.stack([signals.peak_force(r), signals.quasi_steady_force(r)])
+theta0 = jnp.array([float(getattr(params, k)) for k in names])
+fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+for nose, style in (("flat", "-"), ("hemisphere", "--")):
+    cfg = problems.inverse_experiment(nose, cells_per_radius=CPR, duration=DURATION,
+                                      max_velocity=max(velocities))
+    rows = []
+    for v in velocities:
+        F = forces(theta0, v, cfg)
+        J = jax.jacfwd(forces)(theta0, v, cfg)
+        rows.append(np.asarray(J * theta0[None, :] / F[:, None]))
+    rows = np.array(rows)  # (velocity, quantity, constant)
+    for i, k in enumerate(names):
+        for q, ax in enumerate(axes):
+            ax.plot(velocities, rows[:, q, i], style, color=f"C{i}", label=f"{k} ({nose})")
+axes[0].set_title("peak force"); axes[1].set_title("quasi-steady force")
+for ax in axes:
+    ax.set_xlabel("V (m/s)"); ax.grid(alpha=0.3)
+axes[0].set_ylabel("θ ∂F/∂θ / F"); axes[1].legend(fontsize=6, ncol=2)
+save(fig, "sensitivity.png")"""),
+]
+
+
 def main():
     os.makedirs(OUT, exist_ok=True)
     for name, cells in NOTEBOOKS.items():
