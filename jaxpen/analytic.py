@@ -90,13 +90,12 @@ def _uniaxial_deviator(rho, params):
 
     Method: ``g(y) = c(y) - k y`` is sampled on ``_Q_GRID + 1`` equally spaced points of
     ``[0, x]`` (with the closed-form ``g'``); the minimiser is refined inside the grid interval
-    where ``g'`` changes sign, as the root of the derivative of the cubic Hermite interpolant of
-    ``g`` (values and slopes at the interval's ends).  The minimiser is
+    where ``g'`` changes sign by bisection of ``g'`` to round-off.  The minimiser is
     held fixed under differentiation (``stop_gradient``): by the envelope theorem that gives the
     exact first derivatives with respect to ``rho`` and every parameter.  The end point ``y = x``
     (cap binding now) and the elastic branch (``min = 0``) are candidates of the ``min`` with
-    their full gradients.  Accuracy: ~1e-12 relative in ``q`` and ~1e-9 in its
-    gradients (``h = x / 256``); compared with an explicit capped integration of 1e5 steps and
+    their full gradients.  Accuracy: round-off in ``q`` and ~1e-9 in its
+    gradients; compared with an explicit capped integration of 1e5 steps and
     with finite differences in the tests.
     """
     rho = jnp.asarray(rho, dtype=jnp.result_type(float))
@@ -107,14 +106,9 @@ def _uniaxial_deviator(rho, params):
     c_grid, dc_grid, p_grid = _deviator_cap(y_grid, params)
     g_grid = c_grid - k * y_grid
 
-    # Locate the minimiser without gradient and without further evaluations of the loading
-    # curve (this runs inside root solves, where every copy of the soil model costs compile
-    # time): on the grid interval where g' = c' - k (closed form) changes sign next to the grid
-    # minimum, g is interpolated by the cubic Hermite polynomial of its end values and slopes,
-    # whose derivative (a quadratic) is solved for its root in closed form.  The Hermite
-    # derivative is O(h^3)-accurate, so g'(y_ref) ~ 0 to ~1e-9 relative: what the
-    # envelope-theorem gradient below needs (a parabola through three values was not enough:
-    # gradients were off by ~1e-5).
+    # Locate the minimiser without gradient: the grid's argmin, then the interval next to it
+    # where g' = c' - k (closed form) changes sign.  The envelope-theorem gradient below needs
+    # g'(y_ref) ~ 0 to round-off.
     g_ng = jax.lax.stop_gradient(g_grid)
     d_ng = jax.lax.stop_gradient(dc_grid - k)
     x_ng = jax.lax.stop_gradient(x)
@@ -122,18 +116,22 @@ def _uniaxial_deviator(rho, params):
     take = lambda a, i: jnp.take_along_axis(a, i[..., None], axis=-1)[..., 0]  # noqa: E731
     jm = jnp.argmin(g_ng, axis=-1)
     j = jnp.clip(jnp.where(take(d_ng, jm) > 0, jm - 1, jm), 0, _Q_GRID - 1)  # interval [j, j+1]
-    g0, g1, s0, s1 = take(g_ng, j), take(g_ng, j + 1), take(d_ng, j) * h, take(d_ng, j + 1) * h
-    bracket = (s0 <= 0) & (s1 > 0)
-    a2 = 3.0 * (s0 + s1) - 6.0 * (g1 - g0)   # Hermite: g'(t) h = a2 t² + a1 t + s0, t in [0, 1]
-    a1 = s1 - s0 - a2
-    # the upward crossing in [0, 1] of a2 t² + a1 t + s0 (s0 <= 0 < a2 + a1 + s0) in the
-    # cancellation-free form t = -2 s0 / (a1 + sqrt(a1² - 4 a2 s0)), valid for either sign of
-    # a2 (and a2 = 0); safe wheres keep it finite off the bracket
-    disc = a1**2 - 4.0 * a2 * s0
-    root = jnp.sqrt(jnp.where(bracket & (disc > 0), disc, 1.0))
-    denom = a1 + root
-    good = bracket & (disc > 0) & (denom > 0)
-    t_root = jnp.where(good, jnp.clip(-2.0 * s0 / jnp.where(good, denom, 1.0), 0.0, 1.0), 0.0)
+    bracket = (take(d_ng, j) <= 0) & (take(d_ng, j + 1) > 0)
+    # Bisection of g' = c' - k inside the bracketing interval.  A polynomial interpolant of g is
+    # not enough: for n < 2 the power law's p'' ~ eps^(n-2) is singular at eps = 0, and the cap
+    # often releases in the first grid intervals (measured: 5 % errors in d sigma/d alpha at
+    # n = 1.26).  50 halvings reach round-off; no gradient flows through the search.
+    params_ng = jax.tree_util.tree_map(jax.lax.stop_gradient, params)
+    k_ng = jax.lax.stop_gradient(k)
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        up = _deviator_cap(mid, params_ng)[1] - k_ng > 0
+        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, 50, halve, (j * h, (j + 1) * h))
+    t_root = jnp.where(bracket, (0.5 * (lo + hi)) / jnp.where(h > 0, h, 1.0) - j, 0.0)
     y_ref = jnp.clip((j + t_root) * h, 0.0, x_ng)
     # a minimiser at the end point y = x means the cap binds now: keep y = x *with* its
     # gradient there (q = c(x), dq/dx = c'(x)); an interior one is held fixed (envelope theorem)

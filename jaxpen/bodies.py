@@ -102,6 +102,25 @@ class AbstractNose(eqx.Module):
     def _inside(self, r, zeta):
         return (zeta <= 0) & (r <= self.radius_at(jnp.maximum(-zeta, 0.0)))
 
+    # -- arc length along the generatrix (contact-pressure profiles) ---------------------------
+
+    @property
+    def head_arc_length(self) -> float:
+        """Arc length of the generatrix from the tip to the end of the head (where the
+        cylinder begins), m (static)."""
+        raise NotImplementedError(f"{type(self).__name__} has no arc length along its surface")
+
+    def arc_length(self, r_surface, zeta_surface):
+        """Arc length (m) along the generatrix from the tip (on the axis) to the surface point
+        ``(r_surface, zeta_surface)`` (body frame), continued along the cylinder behind the
+        head.  Traced; points off the surface are taken at their nearest generatrix point."""
+        raise NotImplementedError(f"{type(self).__name__} has no arc length along its surface")
+
+    def generatrix_radius(self, s):
+        """Radius (m) of the surface point at arc length ``s`` (m) from the tip (numpy,
+        static; the cylinder, radius ``radius``, beyond ``head_arc_length``)."""
+        raise NotImplementedError(f"{type(self).__name__} has no arc length along its surface")
+
 
 class _PolylineNose(AbstractNose):
     """A nose whose generatrix is a polyline (exact for flat and conical noses)."""
@@ -115,6 +134,35 @@ class _PolylineNose(AbstractNose):
         pr = np.append(pr, self.radius)
         pz = np.append(pz, -(self.length + _TAIL_RADII * self.radius))
         return _polyline_sdf_normal(r, zeta, pr, pz, self._inside(r, zeta))
+
+    def _generatrix(self):
+        pr, pz = self._vertices()
+        pr = np.append(np.asarray(pr, dtype=float), self.radius)
+        pz = np.append(np.asarray(pz, dtype=float), -(self.length + _TAIL_RADII * self.radius))
+        seg = np.hypot(np.diff(pr), np.diff(pz))
+        return pr, pz, np.concatenate([[0.0], np.cumsum(seg)])
+
+    @property
+    def head_arc_length(self) -> float:
+        return float(self._generatrix()[2][-2])
+
+    def arc_length(self, r_surface, zeta_surface):
+        r, zeta = jnp.broadcast_arrays(jnp.asarray(r_surface, dtype=float),
+                                       jnp.asarray(zeta_surface, dtype=float))
+        pts_r, pts_z, cum = self._generatrix()
+        ar, az = pts_r[:-1], pts_z[:-1]
+        er, ez = pts_r[1:] - ar, pts_z[1:] - az
+        len2 = er**2 + ez**2
+        pr, pz = r[..., None], zeta[..., None]
+        t = jnp.clip(((pr - ar) * er + (pz - az) * ez) / len2, 0.0, 1.0)
+        d2 = (pr - (ar + t * er)) ** 2 + (pz - (az + t * ez)) ** 2
+        k = jnp.argmin(d2, axis=-1)
+        tk = jnp.take_along_axis(t, k[..., None], axis=-1)[..., 0]
+        return jnp.take(jnp.asarray(cum[:-1]), k) + tk * jnp.take(jnp.asarray(np.sqrt(len2)), k)
+
+    def generatrix_radius(self, s):
+        pts_r, _, cum = self._generatrix()
+        return np.interp(np.asarray(s, dtype=float), cum, pts_r)
 
 
 def _positive(name, value):
@@ -171,6 +219,23 @@ class Hemisphere(AbstractNose):
         n_r = jnp.where(head, jnp.where(off, r * inv, 0.0), 1.0)
         n_z = jnp.where(head, jnp.where(off, dzc * inv, 1.0), 0.0)
         return phi, n_r, n_z
+
+    @property
+    def head_arc_length(self) -> float:
+        return 0.5 * math.pi * self.radius
+
+    def arc_length(self, r_surface, zeta_surface):
+        R = self.radius
+        r, zeta = jnp.broadcast_arrays(jnp.asarray(r_surface, dtype=float),
+                                       jnp.asarray(zeta_surface, dtype=float))
+        head = zeta > -R
+        return jnp.where(head, R * jnp.arctan2(jnp.maximum(r, 0.0), zeta + R),
+                         0.5 * math.pi * R - (zeta + R))
+
+    def generatrix_radius(self, s):
+        R = self.radius
+        s = np.asarray(s, dtype=float)
+        return np.where(s < 0.5 * math.pi * R, R * np.sin(np.clip(s, 0.0, None) / R), R)
 
 
 class Cone(_PolylineNose):

@@ -53,6 +53,12 @@ class SimConfig(eqx.Module):
         apic: APIC transfers if True, else a PIC/FLIP blend with weight ``flip``.
         flip: FLIP fraction when ``apic`` is False.
         dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
+        pressure_bins: number of arc-length bins of the contact-pressure profile
+            (``Result.contact_pressure``); 0 (default) records none and costs nothing.  The
+            bins split the generatrix from the tip over the head plus one radius of cylinder.
+        snapshot_times: times (s, within ``[0, duration]``) of particle snapshots
+            (``Result.snapshots``), each taken at the end of the nearest output interval;
+            ``()`` (default) records none.
     """
 
     nose: AbstractNose = eqx.field(static=True, default=FlatNose(0.01))
@@ -73,6 +79,9 @@ class SimConfig(eqx.Module):
     apic: bool = eqx.field(static=True, default=True)
     flip: float = eqx.field(static=True, default=0.95)
     dtype: str = eqx.field(static=True, default="float64")
+    pressure_bins: int = eqx.field(static=True, default=0)
+    snapshot_times: tuple[float, ...] = eqx.field(
+        static=True, default=(), converter=lambda ts: tuple(float(t) for t in np.ravel(ts)))
 
     @property
     def h(self) -> float:
@@ -116,6 +125,18 @@ class SimConfig(eqx.Module):
             problems.append(f"max_velocity must be > 0 m/s (got {self.max_velocity:g})")
         if self.dtype not in ("float64", "float32"):
             problems.append(f"dtype must be 'float64' or 'float32' (got {self.dtype!r})")
+        if not (isinstance(self.pressure_bins, (int, np.integer)) and self.pressure_bins >= 0):
+            problems.append(f"pressure_bins must be an integer >= 0 (got {self.pressure_bins!r})")
+        elif self.pressure_bins > 0:
+            try:
+                self.nose.head_arc_length
+            except NotImplementedError:
+                problems.append(f"pressure_bins needs a nose with an arc length; "
+                                f"{type(self.nose).__name__} has none: set pressure_bins=0")
+        bad = [t for t in self.snapshot_times if not 0 <= t <= self.duration * (1 + 1e-9)]
+        if bad:
+            problems.append(f"snapshot_times {bad} lie outside [0, duration = {self.duration:g} s]; "
+                            "request times within the run or lengthen the duration")
         if not problems and self.dt is not None:
             with jax.ensure_compile_time_eval():
                 limit = cfl_time_step(self)

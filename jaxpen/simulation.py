@@ -16,7 +16,7 @@ from .bodies import AbstractNose
 from .config import SimConfig, layout
 from .mpm import Dynamic, init_state, step
 
-__all__ = ["simulate", "Result", "UnstableRunError"]
+__all__ = ["simulate", "Result", "UnstableRunError", "ContactPressure", "Snapshots"]
 
 # A run is flagged unstable when the CFL number it reached passes this.
 _CFL_LIMIT = 1.0
@@ -24,6 +24,69 @@ _CFL_LIMIT = 1.0
 
 class UnstableRunError(RuntimeError):
     """Raised by :meth:`Result.check` for a run that produced NaN or broke the CFL limit."""
+
+
+class ContactPressure(eqx.Module):
+    """Contact-pressure profile along the body surface (``config.pressure_bins > 0``).
+
+    Attributes:
+        distance: bin centres, m, (n_bins,): arc length along the generatrix from the tip (the
+            vertex, on the axis), covering the whole head and one body radius of the cylinder
+            behind it (``0 .. nose.head_arc_length + nose.radius``; a flat face is
+            ``0 .. R``, its cylinder ``R .. 2R``).
+        area: each bin's lateral surface area over the full circle ``∫ 2π r ds``, m², (n_bins,).
+        pressure: normal contact pressure, Pa, (n_out, n_bins): per output interval the mean
+            over its steps of the normal contact force (normal impulse per node / dt), summed
+            per bin and divided by the bin's ``area``.
+        dynamic_pressure: ``ρ0 V²/2`` with the body velocity V at each sample, Pa, (n_out,).
+    """
+
+    distance: Float[Array, " n_bins"]
+    area: Float[Array, " n_bins"]
+    pressure: Float[Array, "n_out n_bins"]
+    dynamic_pressure: Float[Array, " n_out"]
+
+    def dimensionless(self, rho0=None, velocity=None):
+        """``p / (ρ0 V²/2)`` (n_out, n_bins); by default with the run's ``ρ0`` and the body
+        velocity at each sample, else with the given ``rho0`` (kg/m³) and ``velocity`` (m/s,
+        scalar or per sample)."""
+        if rho0 is None and velocity is None:
+            q = self.dynamic_pressure
+        else:
+            if rho0 is None or velocity is None:
+                raise ValueError("give both rho0 and velocity, or neither")
+            q = 0.5 * jnp.asarray(rho0) * jnp.asarray(velocity) ** 2
+            q = jnp.broadcast_to(q, self.dynamic_pressure.shape)
+        return self.pressure / q[..., None]
+
+
+class Snapshots(eqx.Module):
+    """Particle snapshots (``config.snapshot_times``), e.g. for :func:`jaxpen.vtk.write_series`.
+
+    Attributes:
+        t: snapshot times, s, (n_snap,): the end of the output interval nearest to each
+            requested time.
+        r, z: particle positions, m, (n_snap, N).
+        density: kg/m³, (n_snap, N).
+        pressure: Pa, including the artificial viscosity, (n_snap, N).
+        velocity: (v_r, v_z), m/s, (n_snap, N, 2).
+        mass: per-radian particle masses (constant), kg/rad, (N,).
+    """
+
+    t: Float[Array, " n_snap"]
+    r: Float[Array, "n_snap N"]
+    z: Float[Array, "n_snap N"]
+    density: Float[Array, "n_snap N"]
+    pressure: Float[Array, "n_snap N"]
+    velocity: Float[Array, "n_snap N 2"]
+    mass: Float[Array, " N"]
+
+
+def _snapshot_indices(config: SimConfig) -> np.ndarray:
+    """Output index (sample k ends at (k + 1) · output_interval) nearest each snapshot time."""
+    n_out = layout(config).n_out
+    t = np.asarray(config.snapshot_times, dtype=float)
+    return np.clip(np.round(t / config.output_interval).astype(int) - 1, 0, n_out - 1)
 
 
 class Result(eqx.Module):
@@ -35,8 +98,10 @@ class Result(eqx.Module):
             of the per-step contact force over each output interval, so nothing aliases.
         depth: tip penetration below the initial free surface at ``t``, m.
         velocity: body velocity at ``t``, m/s.
-        rod_force: force at the rod gauge, N (``None``: rigid body).
-        contact_pressure: contact-pressure profile (``None``: not recorded yet).
+        rod_force: axial force at the measuring rod's gauge station, N, compression positive,
+            the mean over each output interval like ``force`` (``None``: rigid body).
+        contact_pressure: contact-pressure profile, a :class:`ContactPressure`
+            (``None``: ``config.pressure_bins == 0``).
         max_cfl: largest CFL number reached over each interval.
         total_mass: soil mass on the grid at ``t`` (full circle), kg.
         soil_momentum: axial momentum of the soil at ``t`` (full circle), kg·m/s.
@@ -44,6 +109,8 @@ class Result(eqx.Module):
         unstable: NaN or CFL above 1 by ``t`` (bool).
         nose: the nose of the run (static).
         rho0: initial soil density, kg/m³.
+        snapshots: particle snapshots, a :class:`Snapshots` (``None``: no
+            ``config.snapshot_times``).
     """
 
     t: Float[Array, " n_out"]
@@ -51,7 +118,7 @@ class Result(eqx.Module):
     depth: Float[Array, " n_out"]
     velocity: Float[Array, " n_out"]
     rod_force: Float[Array, " n_out"] | None
-    contact_pressure: Float[Array, "n_out n_bins"] | None
+    contact_pressure: ContactPressure | None
     max_cfl: Float[Array, " n_out"]
     total_mass: Float[Array, " n_out"]
     soil_momentum: Float[Array, " n_out"]
@@ -59,6 +126,7 @@ class Result(eqx.Module):
     unstable: Bool[Array, " n_out"]
     rho0: Float[Array, ""]
     nose: AbstractNose = eqx.field(static=True)
+    snapshots: Snapshots | None = None
 
     def check(self) -> "Result":
         """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable."""
@@ -74,7 +142,7 @@ class Result(eqx.Module):
 
 
 def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=276.0,
-             friction=0.0) -> Result:
+             friction=0.0, progress: bool = False) -> Result:
     """Run a penetration of ``config.nose`` into the sand.
 
     Args:
@@ -82,6 +150,8 @@ def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=
         params: soil constants (traced; default the paper's sand).
         velocity: impact (or constant) body speed, m/s, > 0 and <= ``config.max_velocity``.
         friction: Coulomb friction coefficient between body and soil (traced).
+        progress: show a tqdm bar over the output samples (a host callback per output
+            interval; the result is then computed before ``simulate`` returns).
 
     Returns:
         A :class:`Result`.  ``jax.vmap`` over ``velocity`` or ``params`` and ``jax.jvp`` /
@@ -97,42 +167,105 @@ def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=
     config.validate(velocity if concrete else None)
     dtype = jnp.dtype(config.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
-    return _simulate(config, params, jnp.asarray(velocity, dtype), jnp.asarray(friction, dtype))
+    args = (config, params, jnp.asarray(velocity, dtype), jnp.asarray(friction, dtype))
+    if not progress:
+        return _simulate(*args, False)
+    global _PROGRESS_BAR
+    from tqdm.auto import tqdm
+    _PROGRESS_BAR = tqdm(total=layout(config).n_out, desc="simulate", unit="µs",
+                         unit_scale=config.output_interval * 1e6, leave=False)
+    try:
+        return jax.block_until_ready(_simulate(*args, True))
+    finally:
+        _PROGRESS_BAR.close()
+        _PROGRESS_BAR = None
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _simulate(config: SimConfig, params, velocity, friction) -> Result:
+_PROGRESS_BAR = None
+
+
+def _progress_tick(k):
+    # Under vmap the callback runs once per batch member: advance to the furthest sample seen.
+    bar = _PROGRESS_BAR
+    if bar is not None:
+        done = int(np.max(np.asarray(k))) + 1
+        if done > bar.n:
+            bar.update(done - bar.n)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _simulate(config: SimConfig, params, velocity, friction, progress=False) -> Result:
     lay = layout(config)
     dynamic = Dynamic(params=params, friction=friction)
     state0 = init_state(config, params, velocity)
     drive = config.drive
 
+    has_rod = drive.rod_force(state0.drive) is not None
+    n_bins = config.pressure_bins
+    snap_idx = _snapshot_indices(config)
+    n_snap = len(snap_idx)
+
+    def gauge(state):
+        return drive.rod_force(state.drive) if has_rod else jnp.zeros((), state.force.dtype)
+
     def one_step(carry, _):
-        state, f_sum, cfl_max = carry
+        state, f_sum, rod_sum, cfl_max, p_sum = carry
         state = step(config, dynamic, state)
-        return (state, f_sum + state.force, jnp.maximum(cfl_max, state.cfl)), None
+        if n_bins:
+            p_sum = p_sum + state.contact_pressure
+        return (state, f_sum + state.force, rod_sum + gauge(state),
+                jnp.maximum(cfl_max, state.cfl), p_sum), None
 
     @jax.checkpoint
     def interval(state):
         zero = jnp.zeros((), state.force.dtype)
-        (state, f_sum, cfl_max), _ = jax.lax.scan(
-            one_step, (state, zero, zero), None, length=lay.steps_per_output)
-        return state, f_sum / lay.steps_per_output, cfl_max
+        p0 = jnp.zeros((n_bins,), state.force.dtype) if n_bins else None
+        (state, f_sum, rod_sum, cfl_max, p_sum), _ = jax.lax.scan(
+            one_step, (state, zero, zero, zero, p0), None, length=lay.steps_per_output)
+        n = lay.steps_per_output
+        return state, f_sum / n, rod_sum / n, cfl_max, (p_sum / n if n_bins else None)
 
-    def outer(carry, _):
-        state, nan_seen = carry
-        state, force, cfl = interval(state)
+    def particle_fields(P):
+        return (P.x[:, 0], P.x[:, 1], P.rho, P.p, P.v)
+
+    def outer(carry, k):
+        state, nan_seen, snaps = carry
+        state, force, rod, cfl, pressure = interval(state)
+        if progress:
+            jax.debug.callback(_progress_tick, k)
         P = state.particles
         momentum = 2 * np.pi * jnp.sum(P.mass * P.v[:, 1])
         nan = nan_seen | jnp.isnan(force) | jnp.any(jnp.isnan(P.rho)) | jnp.any(jnp.isnan(P.x))
+        if n_snap:
+            hit = k == jnp.asarray(snap_idx)  # (n_snap,)
+            snaps = tuple(
+                jnp.where(hit.reshape((n_snap,) + (1,) * a.ndim), a[None], buf)
+                for a, buf in zip(particle_fields(P), snaps))
         out = (force, drive.position(state.drive), drive.velocity(state.drive), cfl,
-               state.grid_mass, momentum, nan)
-        return (state, nan), out
+               state.grid_mass, momentum, nan, rod, pressure)
+        return (state, nan, snaps), out
 
-    _, (force, depth, vel, cfl, mass, momentum, nan) = jax.lax.scan(
-        outer, (state0, jnp.zeros((), bool)), None, length=lay.n_out)
+    snaps0 = (tuple(jnp.zeros((n_snap,) + a.shape, a.dtype)
+                    for a in particle_fields(state0.particles)) if n_snap else None)
+    (_, _, snaps), (force, depth, vel, cfl, mass, momentum, nan, rod_force, pressure) = \
+        jax.lax.scan(outer, (state0, jnp.zeros((), bool), snaps0), jnp.arange(lay.n_out),
+                     length=lay.n_out)
     t = jnp.arange(1, lay.n_out + 1, dtype=force.dtype) * config.output_interval
     unstable = nan | (jax.lax.cummax(cfl) > _CFL_LIMIT)
-    return Result(t=t, force=force, depth=depth, velocity=vel, rod_force=None,
-                  contact_pressure=None, max_cfl=cfl, total_mass=mass, soil_momentum=momentum,
-                  has_nan=nan, unstable=unstable, rho0=params.rho0, nose=config.nose)
+    contact_pressure = None
+    if n_bins:
+        from .mpm.contact import pressure_bins
+        centres, _, area = pressure_bins(config.nose, n_bins)
+        contact_pressure = ContactPressure(
+            distance=jnp.asarray(centres, force.dtype), area=jnp.asarray(area, force.dtype),
+            pressure=pressure, dynamic_pressure=0.5 * params.rho0 * vel**2)
+    snapshots = None
+    if n_snap:
+        r, z, rho, p, v = snaps
+        snapshots = Snapshots(t=jnp.asarray((snap_idx + 1) * config.output_interval, force.dtype),
+                              r=r, z=z, density=rho, pressure=p, velocity=v,
+                              mass=state0.particles.mass)
+    return Result(t=t, force=force, depth=depth, velocity=vel, rod_force=rod_force if has_rod else None,
+                  contact_pressure=contact_pressure, max_cfl=cfl, total_mass=mass,
+                  soil_momentum=momentum, has_nan=nan, unstable=unstable, rho0=params.rho0,
+                  nose=config.nose, snapshots=snapshots)

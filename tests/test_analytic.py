@@ -285,3 +285,21 @@ def test_cone_drag_coefficient_gradients_and_vmap(method):
                   / np.abs(np.asarray(theta0)))
     if method == "seed":  # the seed's density does not see the strength constants
         assert grad[5] == 0.0 and grad[6] == 0.0
+
+
+def test_piston_shock_gradients_where_the_cap_releases_early():
+    """Regression: with n < 2 the cap releases within the first grid intervals, where the power
+    law's p'' is singular; the minimiser must still be found to round-off (was 5 % off in
+    d sigma / d alpha at these constants, 30 % off the paper's)."""
+    import equinox as eqx
+
+    base = SandParams().replace(M=2.73e9, n=1.26, A=650.0, B=1.68, G=195e6, alpha=0.42)
+    for name in ("M", "n", "G", "alpha"):
+        x0 = float(getattr(base, name))
+
+        def f(x, name=name):
+            return analytic.piston_shock(276.0, eqx.tree_at(lambda p: getattr(p, name), base, x)).stress
+
+        h = 1e-5 * x0
+        fd = (f(x0 + h) - f(x0 - h)) / (2 * h)
+        np.testing.assert_allclose(jax.grad(f)(jnp.asarray(x0)), fd, rtol=1e-4)

@@ -50,7 +50,9 @@ class State(eqx.Module):
     """Everything the step function carries.
 
     ``force``, ``cfl`` and ``grid_mass`` are the last step's diagnostics (N, dimensionless,
-    kg over the full circle), read by the time loop.
+    kg over the full circle), read by the time loop.  ``contact_pressure`` is the last step's
+    contact pressure per arc-length bin (Pa, (pressure_bins,); ``None`` when
+    ``config.pressure_bins == 0``).
     """
 
     particles: Particles
@@ -59,6 +61,7 @@ class State(eqx.Module):
     force: Float[Array, ""]
     cfl: Float[Array, ""]
     grid_mass: Float[Array, ""]
+    contact_pressure: Float[Array, " n_bins"] | None = None
 
 
 def init_state(config: SimConfig, params: soil.SandParams, velocity) -> State:
@@ -77,4 +80,6 @@ def init_state(config: SimConfig, params: soil.SandParams, velocity) -> State:
     zero = jnp.zeros((), dtype)
     return State(particles=particles, drive=config.drive.init(velocity, zero),
                  step=jnp.zeros((), jnp.int32), force=zero, cfl=zero,
-                 grid_mass=2 * np.pi * jnp.sum(mass))
+                 grid_mass=2 * np.pi * jnp.sum(mass),
+                 contact_pressure=(jnp.zeros((config.pressure_bins,), dtype)
+                                   if config.pressure_bins > 0 else None))

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import soil
 from ..config import SimConfig, layout
-from .contact import rigid_contact
+from .contact import bin_pressure, rigid_contact
 from .shapes import stencil
 from .transfers import g2p, p2g
 from .state import Dynamic, State
@@ -109,8 +109,16 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     drive = config.drive
     z_tip = drive.position(state.drive)
     V = drive.velocity(state.drive)
-    vc_r, vc_z = rigid_contact(v_r, v_z, active, node_r, node_z, config.nose, z_tip, V,
-                               dynamic.friction, config.contact_band * h)
+    n_bins = config.pressure_bins
+    contact = rigid_contact(v_r, v_z, active, node_r, node_z, config.nose, z_tip, V,
+                            dynamic.friction, config.contact_band * h, return_impulse=n_bins > 0)
+    vc_r, vc_z = contact[:2]
+    if n_bins > 0:
+        # Normal force of the body on each node (full circle), binned by arc length.
+        dv_n, r_c, zeta_c = contact[2:]
+        pressure = bin_pressure(config.nose, n_bins, _TWO_PI * g_m * dv_n / dt, r_c, zeta_c, h)
+    else:
+        pressure = None
     vc_r = jnp.where(fix_r, 0.0, vc_r)
     vc_z = jnp.where(fix_z, 0.0, vc_z)
     # Momentum the body gave the soil, axial, full circle -> resistance on the body.
@@ -170,4 +178,4 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         (x_new, v_new, C_new, rho, rho_max, p_max, slope_max, s_new, p_new + q))
     return State(particles=particles, drive=drive.advance(state.drive, force, dt),
                  step=state.step + 1, force=force, cfl=cfl,
-                 grid_mass=_TWO_PI * jnp.sum(g_m))
+                 grid_mass=_TWO_PI * jnp.sum(g_m), contact_pressure=pressure)

@@ -1,0 +1,608 @@
+"""Fitting the soil constants: transformed parameters, weighted residuals, LM / optax loops
+that save their state after every iteration, and the statistics of the answer.
+
+Residuals: ``r_i = (value_i - model_i) / uncertainty_i`` — the relative misfit divided by the
+relative uncertainty, so a force of 200 kN and a drag coefficient of 0.4 weigh alike when
+measured alike.  Loss ``= ½ Σ r_i²``.
+
+Parameters are fitted in a transformed space ``u`` (:class:`ParameterSpace`): ``log(x/x_ref)``
+for positive constants, ``logit((x - lo)/(hi - lo))`` for bounded ones (``n``, ``B``,
+``alpha``, ...), so that every ``u`` maps to a physical soil.
+
+Optimisers: ``"lm"`` — Levenberg–Marquardt on the forward-mode Jacobian (``jax.jacfwd``; six
+constants need six tangents and no tape) with Nielsen's damping update; ``"adam"`` and
+``"lbfgs"`` from optax on the loss, with the gradient ``Jᵀ r`` from the same forward-mode
+Jacobian.  After every iteration the state is written to ``<state_dir>/fit_state.json`` (and
+``optax_state.npz`` for optax), atomically; ``resume=True`` continues from it and reaches the
+same answer as an uninterrupted run (the loops are deterministic functions of the saved state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxpen.soil import SandParams
+
+from .data import TestSet
+from .model import Model, make_model
+
+__all__ = ["ParameterSpace", "FitResult", "fit", "residual_function", "DEFAULT_FREE",
+           "TRANSFORMS", "StateMismatch"]
+
+#: The constants DESIGN.md §8 asks the calibration to fit.
+DEFAULT_FREE = ("M", "n", "A", "B", "G", "alpha")
+
+#: ``name -> ("log", x_ref)`` or ``("logit", lo, hi)``.  ``B``'s upper bound is also capped below
+#: the Hugoniot singularity at ``rho4`` (``1 - B eps4 > 0``) for the base parameters.
+TRANSFORMS = {
+    "rho0": ("log", 1760.0),
+    "M": ("log", 2.1e9),
+    "n": ("logit", 0.5, 5.0),
+    "A": ("log", 500.0),
+    "B": ("logit", 1.0, 4.5),
+    "rho1": ("log", 1860.0),
+    "rho4": ("log", 2150.0),
+    "bezier_a": ("logit", 0.0, 0.5),
+    "bezier_b": ("logit", 0.0, 0.5),
+    "G": ("log", 150e6),
+    "alpha": ("logit", 0.0, 3.0),
+    "cohesion": ("log", 1e5),
+    "c0": ("log", 350.0),
+    "gamma_c": ("logit", 1.0, 20.0),
+    "gamma_p": ("logit", 1.0, 50.0),
+}
+
+STATE_FILE = "fit_state.json"
+OPTAX_FILE = "optax_state.npz"
+
+
+class StateMismatch(ValueError):
+    """``resume`` found a saved state of a different fit (other data, model or constants)."""
+
+
+class ParameterSpace:
+    """Map between the free constants (physical units) and the unconstrained vector ``u``.
+
+    Args:
+        free: names of the free :class:`SandParams` fields, e.g. ``("M", "n", "A", "B")``.
+        base: the soil whose other fields stay fixed (and the source of ``B``'s cap).
+        bounds: optional overrides ``{name: (lo, hi)}`` (logit) or ``{name: None}`` (log).
+    """
+
+    def __init__(self, free: Sequence[str], base: SandParams | None = None,
+                 bounds: dict | None = None):
+        self.base = SandParams() if base is None else base
+        free = tuple(free)
+        unknown = [f for f in free if f not in TRANSFORMS]
+        if unknown:
+            raise ValueError(f"cannot fit {', '.join(unknown)}: choose from {', '.join(TRANSFORMS)}")
+        if len(set(free)) != len(free):
+            raise ValueError(f"free constants repeated: {','.join(free)}")
+        if not free:
+            raise ValueError("no free constants: give at least one, e.g. --free A,B")
+        self.free = free
+        self.specs = {}
+        for name in free:
+            spec = TRANSFORMS[name]
+            if bounds and name in bounds:
+                b = bounds[name]
+                spec = ("log", float(getattr(self.base, name))) if b is None else ("logit", *b)
+            if name == "B" and spec[0] == "logit":
+                eps4 = 1.0 - float(self.base.rho0) / float(self.base.rho4)
+                spec = ("logit", spec[1], min(spec[2], 0.98 / eps4))
+            self.specs[name] = spec
+
+    def describe(self) -> dict:
+        return {n: list(s) for n, s in self.specs.items()}
+
+    def _to_x(self, name, u):
+        spec = self.specs[name]
+        if spec[0] == "log":
+            return spec[1] * jnp.exp(u)
+        lo, hi = spec[1], spec[2]
+        return lo + (hi - lo) * jax.nn.sigmoid(u)
+
+    def _to_u(self, name, x):
+        spec = self.specs[name]
+        x = np.asarray(x, dtype=float)
+        if spec[0] == "log":
+            if not x > 0:
+                raise ValueError(f"{name} = {x:g} must be > 0 to be fitted (log transform)")
+            return float(np.log(x / spec[1]))
+        lo, hi = spec[1], spec[2]
+        if not lo < x < hi:
+            raise ValueError(f"{name} = {x:g} lies outside the fitting bounds ({lo:g}, {hi:g}); "
+                             "start inside them or change the bounds")
+        y = (x - lo) / (hi - lo)
+        return float(np.log(y) - np.log1p(-y))
+
+    def to_physical(self, u) -> dict:
+        """``{name: value}`` (physical units) of the vector ``u``; works on tracers."""
+        return {n: self._to_x(n, u[i]) for i, n in enumerate(self.free)}
+
+    def to_params(self, u) -> SandParams:
+        """The full :class:`SandParams` for ``u`` (other fields from ``base``); traceable."""
+        x = self.to_physical(u)
+        return eqx.tree_at(lambda p: [getattr(p, n) for n in self.free], self.base,
+                           [jnp.asarray(x[n], dtype=jnp.result_type(float)) for n in self.free])
+
+    def to_unconstrained(self, values: dict | SandParams) -> np.ndarray:
+        """``u`` of the physical values (a dict or a SandParams; missing names from ``base``)."""
+        get = (lambda n: getattr(values, n)) if isinstance(values, SandParams) else (
+            lambda n: values.get(n, getattr(self.base, n)))
+        return np.array([self._to_u(n, get(n)) for n in self.free], dtype=float)
+
+    def dx_du(self, u) -> np.ndarray:
+        """``d x_i / d u_i`` (the transforms are separable), physical units per unit ``u``."""
+        return np.array([float(jax.grad(lambda t, n=n: self._to_x(n, t))(jnp.asarray(u[i])))
+                         for i, n in enumerate(self.free)])
+
+
+def residual_function(tests: TestSet, model: Model, space: ParameterSpace):
+    """``r(u) = (value - model(u)) / uncertainty``, shape ``(len(tests),)``, a jittable function."""
+    predict = model.predictor(tests)
+    values = jnp.asarray(tests.values)
+    unc = jnp.asarray(tests.uncertainties)
+
+    def residuals(u):
+        return (values - predict(space.to_params(u))) / unc
+
+    return residuals, predict
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(tests, model, space):
+    """Jitted residual and (residual, Jacobian) functions, cached per (data, model, free
+    constants) so that a resumed or repeated fit in the same process does not recompile."""
+    key = json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
+                      space.describe(), repr(space.base)], default=str)
+    if key not in _COMPILED:
+        if len(_COMPILED) > 8:
+            _COMPILED.clear()
+        residuals, predict = residual_function(tests, model, space)
+        _COMPILED[key] = (residuals, predict, jax.jit(residuals),
+                          jax.jit(lambda u: (residuals(u), jax.jacfwd(residuals)(u))))
+    return _COMPILED[key]
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Outcome of :func:`fit` (physical units throughout).
+
+    Attributes:
+        params: fitted free constants ``{name: value}``.
+        stderr: standard errors ``{name: value}`` from the linearised covariance
+            ``s² (J_xᵀ J_x)⁻¹`` at the optimum, ``J_x`` the Jacobian of the residuals w.r.t. the
+            physical constants and ``s² = 2 loss / (m - p)`` the residual variance (reduced
+            χ²), as for ``scipy.optimize.curve_fit(absolute_sigma=False)``: errors then follow
+            the actual scatter even if the stated uncertainties are off by a common factor.
+            ``stderr_stated`` uses ``s² = 1`` (stated uncertainties trusted).  With ``m <= p``
+            no variance can be estimated and ``s² = 1`` is used.
+        correlation: correlation matrix (list of lists, order of ``free``).
+        residuals: per-row normalised residuals ``(value - model)/uncertainty``.
+        predictions: per-row model values, SI.
+        singular_values: of the scaled Jacobian ``∂r/∂ln x`` (relative sensitivities),
+            descending.
+        undetermined: directions the data cannot determine, judged with the stated
+            uncertainties: singular values below 1 (that combination of ln-constants has a
+            standard error over 100 %) or below ``rcond × max``, plus any constant whose own
+            relative standard error exceeds 100 %; each named by its dominant constants, e.g.
+            ``"0.71 G -0.70 M"``.
+        params_soil: the full fitted :class:`SandParams`.
+        start: the starting values of the free constants.
+    """
+
+    free: tuple
+    params: dict
+    stderr: dict
+    stderr_stated: dict
+    correlation: list
+    residuals: list
+    predictions: list
+    loss: float
+    iterations: int
+    converged: bool
+    message: str
+    singular_values: list
+    singular_vectors: list
+    undetermined: list
+    chi2_reduced: float
+    history: list
+    params_soil: SandParams
+    optimizer: str
+    model: dict
+    skipped: list
+    elapsed_s: float
+    u: list
+    start: dict | None = None
+
+    def to_json(self, tests: TestSet | None = None, start: dict | None = None,
+                true: dict | None = None) -> dict:
+        rows = []
+        if tests is not None:
+            for m, r, p in zip(tests.rows, self.residuals, self.predictions):
+                rows.append({"line": m.line, "nose": m.nose, "half_angle_deg": m.half_angle_deg,
+                             "velocity": m.velocity, "quantity": m.quantity, "value": m.value,
+                             "uncertainty": m.uncertainty, "model": p, "residual": r,
+                             "source": m.source})
+        out = {
+            "params": self.params, "stderr": self.stderr, "stderr_stated": self.stderr_stated,
+            "correlation": {"names": list(self.free), "matrix": self.correlation},
+            "residuals": rows if rows else self.residuals,
+            "loss": self.loss, "chi2_reduced": self.chi2_reduced,
+            "iterations": self.iterations, "converged": self.converged, "message": self.message,
+            "identifiability": {"singular_values": self.singular_values,
+                                "singular_vectors": self.singular_vectors,
+                                "undetermined": self.undetermined},
+            "optimizer": self.optimizer, "model": self.model, "skipped_rows": self.skipped,
+            "elapsed_s": self.elapsed_s,
+            "all_params": {f: float(getattr(self.params_soil, f))
+                           for f in self.params_soil.__dataclass_fields__},
+        }
+        start = self.start if start is None else start
+        if start is not None:
+            out["start"] = start
+        if true is not None:
+            out["true"] = true
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# State files
+# ----------------------------------------------------------------------------------------------
+
+def _write_json_atomic(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1)
+    os.replace(tmp, path)  # a crash mid-write leaves the previous state intact
+
+
+def _fingerprint(tests, model, space, optimizer, options):
+    base = {f: float(getattr(space.base, f)) for f in space.base.__dataclass_fields__
+            if f not in space.free}
+    return {"data": tests.fingerprint(), "model": model.describe(), "free": list(space.free),
+            "fixed": base, "transforms": space.describe(), "optimizer": optimizer,
+            "options": options}
+
+
+# ----------------------------------------------------------------------------------------------
+# The fit
+# ----------------------------------------------------------------------------------------------
+
+def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = DEFAULT_FREE,
+        start: dict | SandParams | None = None, base: SandParams | None = None,
+        optimizer: str = "lm", max_iter: int = 50, state_dir: str | None = None,
+        resume: bool = False, progress: bool = True, learning_rate: float = 0.05,
+        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
+        skip_unsupported: bool = True, bounds: dict | None = None,
+        callback: Callable | None = None) -> FitResult:
+    """Fit the free soil constants to a test set.
+
+    Args:
+        tests: validated data (:func:`calibrate.load_tests`).
+        model: a :class:`Model` or its name (``"analytic"``, ``"piston"``, ``"mpm"``).
+        free: names of the fitted :class:`SandParams` fields.
+        start: starting values of (some of) the free constants; others from ``base``.
+        base: the soil whose non-free constants are kept (default: the paper's sand).
+        optimizer: ``"lm"`` (Levenberg–Marquardt), ``"adam"`` or ``"lbfgs"`` (optax).
+        max_iter: iterations in all (a resumed fit counts the ones already done).
+        state_dir: where the state is saved after each iteration (``None``: not saved).
+        resume: continue from ``state_dir``'s saved state (error if it is another fit).
+        progress: show a tqdm bar (iteration, loss, current constants).
+        learning_rate: adam's step in ``u`` (log / logit units).
+        ftol, xtol, gtol: LM stops when the relative loss decrease, the step in ``u``
+            (max-norm) or the gradient (max-norm) falls below these.
+        rcond: singular values of the scaled Jacobian below ``max(rcond × max, 1)`` mark
+            undetermined directions (below 1: known to worse than ±100 % given the stated
+            uncertainties).
+        skip_unsupported: drop rows the model cannot predict (listed in ``skipped``) instead
+            of raising.
+        bounds: overrides of the transform bounds (see :class:`ParameterSpace`).
+        callback: called as ``callback(iteration, u, loss)`` after each saved iteration (for
+            tests that simulate an interruption by raising).
+    """
+    t_start = time.perf_counter()
+    model = make_model(model) if isinstance(model, str) else model
+    if optimizer not in ("lm", "adam", "lbfgs"):
+        raise ValueError(f"unknown optimizer {optimizer!r}; use lm, adam or lbfgs")
+    mask = model.supported(tests)
+    skipped = [{"line": m.line, "row": m.label(), "why": model.unsupported(m)}
+               for m, ok in zip(tests, mask) if not ok]
+    if skipped and not skip_unsupported:
+        raise ValueError(f"model '{model.name}' cannot predict {len(skipped)} row(s), e.g. "
+                         f"line {skipped[0]['line']}: {skipped[0]['why']}")
+    used = tests.select(mask)
+    if len(used) == 0:
+        raise ValueError(f"model '{model.name}' can predict none of the {len(tests)} rows "
+                         f"({skipped[0]['why'] if skipped else ''})")
+    space = ParameterSpace(free, base, bounds)
+    u0 = space.to_unconstrained(start if start is not None else space.base)
+    residuals, predict, res_jit, jac_jit = _compiled(used, model, space)
+
+    fingerprint = _fingerprint(used, model, space, optimizer,
+                               {"learning_rate": learning_rate} if optimizer == "adam" else {})
+    state_path = os.path.join(state_dir, STATE_FILE) if state_dir else None
+    if state_dir:
+        os.makedirs(state_dir, exist_ok=True)
+    saved = None
+    if resume:
+        if not state_path or not os.path.exists(state_path):
+            raise FileNotFoundError(f"--resume: no saved state {state_path}; run without "
+                                    "--resume first")
+        with open(state_path) as fh:
+            saved = json.load(fh)
+        if saved["fingerprint"] != json.loads(json.dumps(fingerprint)):
+            raise StateMismatch(f"the state in {state_path} belongs to another fit (different "
+                                "data, model, free constants or optimizer); use another --out "
+                                "or drop --resume")
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=max_iter, desc=f"fit {model.name}/{optimizer}", unit="it",
+                   dynamic_ncols=True)
+
+    def report(it, u, loss, extra=None):
+        if bar is not None:
+            x = space.to_physical(jnp.asarray(u))
+            post = {"loss": f"{loss:.4g}"}
+            post.update({n: f"{float(v):.4g}" for n, v in x.items()})
+            if extra:
+                post.update(extra)
+            bar.n = it
+            bar.set_postfix(post, refresh=True)
+
+    # A cheap model evaluates its trial points with the Jacobian function too: one compilation
+    # instead of two (compiling dominates a surrogate fit); an expensive one keeps the plain
+    # residual for trials (no tangents to carry).
+    trial = (lambda u: jac_jit(u)[0]) if model.cheap else res_jit
+    runner = _run_lm if optimizer == "lm" else _run_optax
+    try:
+        state = runner(optimizer, u0, trial, jac_jit, max_iter, state_path, saved, fingerprint,
+                       report, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
+                       gtol=gtol, start_values={n: float(v) for n, v in
+                                                space.to_physical(jnp.asarray(u0)).items()})
+    finally:
+        if bar is not None:
+            bar.close()
+    u = np.asarray(state["u"], dtype=float)
+    return _summarise(u, state, used, model, space, jac_jit, predict, rcond, skipped,
+                      optimizer, time.perf_counter() - t_start)
+
+
+def _new_state(fingerprint, u0, start_values):
+    return {"fingerprint": fingerprint, "u": [float(x) for x in u0], "iteration": 0,
+            "loss": None, "converged": False, "message": "", "history": [], "start": start_values}
+
+
+def _save(state_path, state, callback):
+    if state_path:
+        _write_json_atomic(state_path, state)
+    if callback is not None:
+        callback(state["iteration"], np.asarray(state["u"]), state["loss"])
+
+
+def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, report, callback,
+            ftol, xtol, gtol, start_values, max_step=3.0, **__):
+    """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
+
+    An iteration is one trial step, accepted or rejected; the saved state (``u``, ``lam``,
+    ``nu``) determines the rest of the run, and ``r, J`` are recomputed from ``u`` on resume
+    (the same deterministic function, so the same numbers).
+    """
+    if saved is None:
+        state = _new_state(fingerprint, u0, start_values)
+        state.update(lam=None, nu=2.0)
+    else:
+        state = saved
+    u = np.asarray(state["u"], dtype=float)
+    r, J = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+    loss = 0.5 * float(r @ r)
+    state["loss"] = loss
+    report(state["iteration"], u, loss)
+    while state["iteration"] < max_iter and not state["converged"]:
+        lam, nu = state["lam"], state["nu"]
+        g = J.T @ r
+        H = J.T @ J
+        if lam is None:  # first iteration: damping on the scale of the curvature
+            lam = 1e-3 * float(np.max(np.diag(H)))
+        # Levenberg's damping lam * I (not Marquardt's lam * diag(H)): u is already a
+        # dimensionless log / logit coordinate, and diag(H) scaling would make steps along
+        # weakly-sensitive constants huge, throwing them into the flat tails of their
+        # transforms where the gradient vanishes.  The cap bounds one step (a factor e^3).
+        step = np.linalg.solve(H + lam * np.eye(len(u)), -g)
+        big = np.max(np.abs(step))
+        if big > max_step:
+            step = step * (max_step / big)
+        u_try = u + step
+        r_try = np.asarray(res_jit(jnp.asarray(u_try)))
+        loss_try = 0.5 * float(r_try @ r_try) if np.all(np.isfinite(r_try)) else math.inf
+        predicted = -(g @ step + 0.5 * step @ H @ step)
+        rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
+        accepted = bool(rho > 1e-4)
+        state["iteration"] += 1
+        if accepted:
+            decrease = loss - loss_try
+            u = u_try
+            r, J = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+            loss = 0.5 * float(r @ r)
+            state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            state["nu"] = 2.0
+            g_new = J.T @ r
+            if decrease <= ftol * max(loss, 1e-300) or loss == 0.0:
+                state["converged"], state["message"] = True, "relative loss decrease below ftol"
+            elif np.max(np.abs(step)) < xtol:
+                state["converged"], state["message"] = True, "step below xtol"
+            elif np.max(np.abs(g_new)) < gtol:
+                state["converged"], state["message"] = True, "gradient below gtol"
+        else:
+            state["lam"] = lam * nu
+            state["nu"] = nu * 2.0
+            if state["lam"] > 1e16:
+                state["converged"], state["message"] = True, "damping diverged (no descent step)"
+        state["u"] = [float(x) for x in u]
+        state["loss"] = loss
+        state["history"].append({"iteration": state["iteration"], "loss": loss,
+                                 "accepted": accepted, "lam": state["lam"]})
+        _save(state_path, state, callback)
+        report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
+    if not state["converged"]:
+        state["message"] = f"stopped at max_iter = {max_iter}"
+    _save(state_path, state, None)
+    return state
+
+
+def _run_optax(name, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, report,
+               callback, learning_rate, start_values, **__):
+    """optax adam / lbfgs on ``½ Σ r²`` with the forward-mode gradient ``Jᵀ r``.
+
+    The optax state pytree is saved leaf by leaf to ``optax_state.npz`` beside the JSON state
+    and restored into the structure of a fresh ``init`` (same optimiser, same shapes).
+    """
+    import optax
+
+    def loss_fn(u):
+        r = res_jit(u)
+        return 0.5 * jnp.sum(r * r)
+
+    def value_and_grad(u):
+        r, J = jac_jit(u)
+        return 0.5 * jnp.sum(r * r), J.T @ r
+
+    if name == "adam":
+        opt = optax.adam(learning_rate)
+    else:
+        # Backtracking (Armijo) line search needs only loss values: no reverse-mode pass through
+        # the model, the gradient stays forward-mode.
+        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=30, store_grad=False))
+    npz_path = (os.path.join(os.path.dirname(state_path), OPTAX_FILE) if state_path else None)
+    u = jnp.asarray(u0)
+    opt_state = opt.init(u)
+    if saved is None:
+        state = _new_state(fingerprint, u0, start_values)
+    else:
+        state = saved
+        u = jnp.asarray(np.asarray(state["u"], dtype=float))
+        leaves, treedef = jax.tree_util.tree_flatten(opt.init(u))
+        with np.load(npz_path) as z:
+            loaded = [jnp.asarray(z[f"leaf{i}"], dtype=leaf.dtype) for i, leaf in enumerate(leaves)]
+        opt_state = jax.tree_util.tree_unflatten(treedef, loaded)
+
+    @jax.jit
+    def update(u, opt_state, value, grad):
+        if name == "adam":
+            updates, opt_state = opt.update(grad, opt_state, u)
+        else:
+            updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad,
+                                            value_fn=loss_fn)
+        return optax.apply_updates(u, updates), opt_state
+
+    value, grad = value_and_grad(u)
+    state["loss"] = float(value)
+    report(state["iteration"], np.asarray(u), float(value))
+    while state["iteration"] < max_iter:
+        u, opt_state = update(u, opt_state, value, grad)
+        value, grad = value_and_grad(u)
+        state["iteration"] += 1
+        state["u"] = [float(x) for x in np.asarray(u)]
+        state["loss"] = float(value)
+        state["history"].append({"iteration": state["iteration"], "loss": float(value)})
+        if npz_path:
+            leaves = jax.tree_util.tree_leaves(opt_state)
+            tmp = npz_path + ".tmp.npz"
+            np.savez(tmp, **{f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)})
+            os.replace(tmp, npz_path)
+        _save(state_path, state, callback)
+        report(state["iteration"], np.asarray(u), float(value))
+        if not np.isfinite(float(value)):
+            state["message"] = "loss is not finite; lower the learning rate"
+            break
+    if not state["message"]:
+        state["message"] = f"stopped at max_iter = {max_iter}"
+    _save(state_path, state, None)
+    return state
+
+
+def _name_direction(names, v, threshold=0.3):
+    """``("0.71 G -0.70 M", ["G", "M"])``: the components of a unit vector above ``threshold``."""
+    order = np.argsort(-np.abs(v))
+    sign = 1.0 if v[order[0]] >= 0 else -1.0
+    dominant = [names[i] for i in order if abs(v[i]) >= threshold]
+    parts = [f"{sign * v[i]:+.2f} {names[i]}" for i in order if abs(v[i]) >= threshold]
+    return " ".join(parts).lstrip("+"), dominant
+
+
+def _summarise(u, state, tests, model, space, jac_jit, predict, rcond, skipped, optimizer,
+               elapsed):
+    r, J_u = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+    names = list(space.free)
+    x = space.to_physical(jnp.asarray(u))
+    x = np.array([float(x[n]) for n in names])
+    J_x = J_u / space.dx_du(u)[None, :]          # ∂r/∂x, physical units
+    scale = np.where(x != 0, np.abs(x), 1.0)
+    J_rel = J_x * scale[None, :]                  # ∂r/∂ln x: relative sensitivities
+    m, p = J_rel.shape
+    loss = 0.5 * float(r @ r)
+    s2 = 2.0 * loss / (m - p) if m > p else 1.0
+    U, S, Vt = np.linalg.svd(J_rel, full_matrices=True)
+    # fewer rows than constants: the missing singular values are zeros (null space of J)
+    S = np.concatenate([S, np.zeros(p - S.size)])
+    S_safe = np.where(S > 0, S, np.nan)
+    cov_rel = (Vt.T / S_safe**2) @ Vt            # (J_relᵀ J_rel)⁻¹ in the basis of ln x
+    with np.errstate(invalid="ignore"):
+        rel_err_stated = np.sqrt(np.diag(cov_rel))
+    rel_err_stated = np.where(np.isfinite(rel_err_stated), rel_err_stated, np.inf)
+    err_stated = rel_err_stated * scale
+    err = err_stated * math.sqrt(s2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov_rel / np.outer(rel_err_stated, rel_err_stated)
+    corr = np.where(np.isfinite(corr), corr, np.nan)
+    # Identifiability is judged against the *stated* uncertainties (a property of the test
+    # design, not of one noise draw): the residuals are normalised by them, so S_k is the
+    # inverse standard error of the combination V_k of ln-constants.  S_k < 1 means that
+    # combination is known to worse than ±100 %; S_k < rcond S_max flags numerical rank loss.
+    undetermined = []
+    smax = float(S[0]) if S.size else 0.0
+    for k in range(len(S)):
+        if smax == 0 or S[k] < max(rcond * smax, 1.0):
+            text, dominant = _name_direction(names, Vt[k])
+            undetermined.append({"singular_value": float(S[k]),
+                                 "relative": float(S[k] / smax) if smax else 0.0,
+                                 "direction": text, "constants": dominant})
+    poorly = [n for n, e in zip(names, rel_err_stated) if not e < 1.0]
+    for n in poorly:
+        if not any(n in d["constants"] for d in undetermined):
+            undetermined.append({"singular_value": None, "relative": None,
+                                 "direction": f"{n} (relative standard error > 100 %)",
+                                 "constants": [n]})
+    preds = np.asarray(predict(space.to_params(jnp.asarray(u))))
+
+    def clean(a):
+        return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
+
+    return FitResult(
+        free=tuple(names), params=dict(zip(names, map(float, x))),
+        stderr={n: (float(e) if np.isfinite(e) else None) for n, e in zip(names, err)},
+        stderr_stated={n: (float(e) if np.isfinite(e) else None) for n, e in zip(names, err_stated)},
+        correlation=[clean(row) for row in corr], residuals=[float(v) for v in r],
+        predictions=[float(v) for v in preds], loss=loss, iterations=int(state["iteration"]),
+        converged=bool(state.get("converged", False)), message=state.get("message", ""),
+        singular_values=[float(s) for s in S], singular_vectors=[clean(v) for v in Vt],
+        undetermined=undetermined, chi2_reduced=float(s2) if m > p else float("nan"),
+        history=state["history"], params_soil=space.to_params(jnp.asarray(u)),
+        optimizer=optimizer, model=model.describe(), skipped=skipped, elapsed_s=elapsed,
+        u=[float(v) for v in u], start=state.get("start"))

@@ -1,0 +1,187 @@
+"""Writing a fit's results: ``result.json``, ``summary.md`` and plots of data vs model."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+
+from .data import Measurement, TestSet
+from .fit import FitResult
+
+__all__ = ["write_report", "summary_table"]
+
+_UNITS = {"M": "Pa", "A": "m/s", "G": "Pa", "rho0": "kg/m³", "rho1": "kg/m³", "rho4": "kg/m³",
+          "cohesion": "Pa", "c0": "m/s"}
+_QUANTITY_UNITS = {"peak_force": ("kN", 1e-3), "quasi_steady_force": ("kN", 1e-3),
+                   "drag_coefficient": ("–", 1.0)}
+
+
+def _fmt(x, digits=4):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}g}"
+
+
+def summary_table(result: FitResult, start: dict | None = None, true: dict | None = None) -> str:
+    """A plain-text table: constant, (true,) start, fitted, standard error (, error vs true)."""
+    head = ["constant", "unit"] + (["true"] if true else []) + (["start"] if start else []) + [
+        "fitted", "std err"] + (["fit/true-1"] if true else [])
+    rows = []
+    for n in result.free:
+        row = [n, _UNITS.get(n, "–")]
+        if true:
+            row.append(_fmt(true.get(n)))
+        if start:
+            row.append(_fmt(start.get(n)))
+        row += [_fmt(result.params[n]), _fmt(result.stderr[n], 2)]
+        if true:
+            row.append(f"{result.params[n] / true[n] - 1:+.2%}" if true.get(n) else "—")
+        rows.append(row)
+    widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
+    line = lambda r: "  ".join(str(c).rjust(w) for c, w in zip(r, widths))  # noqa: E731
+    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def _markdown(result: FitResult, tests: TestSet, start, true, plots) -> str:
+    md = ["# Calibration summary", ""]
+    sources = sorted({m.source for m in tests})
+    md.append(f"Data: `{tests.path or '<in memory>'}`, {len(tests)} rows used; sources: "
+              + ", ".join(f"`{s}`" for s in sources))
+    if any("synthetic" in s.lower() for s in sources):
+        md += ["", "**These data are synthetic (a twin experiment), not measurements.**"]
+    md += ["", f"Model: `{json.dumps(result.model)}`; optimizer `{result.optimizer}`; "
+               f"{result.iterations} iterations; {result.message}; loss {result.loss:.4g}; "
+               f"reduced χ² {result.chi2_reduced:.3g}; {result.elapsed_s:.1f} s.", ""]
+    if result.skipped:
+        md.append(f"Skipped {len(result.skipped)} row(s) the model cannot predict: "
+                  + "; ".join(f"line {s['line']} ({s['row']})" for s in result.skipped[:10])
+                  + (" ..." if len(result.skipped) > 10 else ""))
+        md.append("")
+    md += ["## Fitted constants", "", "Standard errors from the linearised covariance "
+           "s²(JᵀJ)⁻¹ at the optimum, s² the residual variance (reduced χ²); `stderr_stated` in "
+           "result.json trusts the stated uncertainties instead (s² = 1).", "", "```",
+           summary_table(result, start, true), "```", "", "## Correlation", "",
+           "| | " + " | ".join(result.free) + " |", "|---" * (len(result.free) + 1) + "|"]
+    for n, row in zip(result.free, result.correlation):
+        md.append(f"| {n} | " + " | ".join(_fmt(c, 2) for c in row) + " |")
+    md += ["", "## Identifiability", "",
+           "Singular values of the scaled Jacobian ∂r/∂ln x (relative sensitivities): "
+           + ", ".join(_fmt(s, 3) for s in result.singular_values) + ".", ""]
+    if result.undetermined:
+        md.append("The data cannot determine these directions (combinations of constants):")
+        md += [f"- `{d['direction']}`" + (f" (σ/σ_max = {d['relative']:.1e})"
+                                           if d.get("relative") is not None else "")
+               for d in result.undetermined]
+    else:
+        md.append("All free constants are determined by the data (no near-zero singular value).")
+    md += ["", "## Residuals per test", "", "| line | test | value | model | (value−model)/unc |",
+           "|---|---|---|---|---|"]
+    for m, p, r in zip(tests.rows, result.predictions, result.residuals):
+        md.append(f"| {m.line} | {m.label()} | {m.value:.4g} | {p:.4g} | {r:+.2f} |")
+    if plots:
+        md += ["", "## Plots", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
+                                      for p in plots]
+    return "\n".join(md) + "\n"
+
+
+def _plots(result: FitResult, tests: TestSet, out_dir: str, model) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    groups: dict = {}
+    for i, m in enumerate(tests):
+        groups.setdefault(m.configuration, []).append(i)
+    curves = _model_curves(result, tests, model, groups)
+    paths = []
+    for (nose, half, radius), idx in groups.items():
+        quantities = sorted({tests.rows[i].quantity for i in idx})
+        fig, axes = plt.subplots(1, len(quantities), figsize=(4.2 * len(quantities), 3.6),
+                                 squeeze=False)
+        title = f"cone {half:g}°" if nose == "cone" else nose
+        for ax, q in zip(axes[0], quantities):
+            unit, k = _QUANTITY_UNITS[q]
+            sel = [i for i in idx if tests.rows[i].quantity == q]
+            v = np.array([tests.rows[i].velocity for i in sel])
+            y = np.array([tests.rows[i].value for i in sel]) * k
+            e = np.array([tests.rows[i].uncertainty for i in sel]) * k
+            ax.errorbar(v, y, yerr=e, fmt="o", ms=4, capsize=2, label="data")
+            pred = np.array([result.predictions[i] for i in sel]) * k
+            order = np.argsort(v)
+            curve = curves.get(((nose, half, radius), q))
+            if curve is not None:
+                ax.plot(curve[0], curve[1] * k, "-", label=f"fitted {result.model['name']}")
+            else:
+                ax.plot(v[order], pred[order], "s--", ms=4, label=f"fitted {result.model['name']}")
+            ax.set_xlabel("impact velocity, m/s")
+            ax.set_ylabel(f"{q.replace('_', ' ')}, {unit}")
+            ax.set_title(f"{title}, R = {radius * 1e3:g} mm")
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        name = f"fit_{nose}{'_' + format(half, 'g') if nose == 'cone' else ''}.png"
+        path = os.path.join(out_dir, name)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _model_curves(result, tests, model, groups, n_grid=30):
+    """``{(configuration, quantity): (velocity grid, model values)}`` from one jitted call of
+    a cheap model over all curves; ``{}`` for an expensive model (drawn at the data only)."""
+    import jax
+    if model is None or not getattr(model, "cheap", False):
+        return {}
+    rows, keys = [], []
+    for config, idx in groups.items():
+        for q in sorted({tests.rows[i].quantity for i in idx}):
+            v = np.array([tests.rows[i].velocity for i in idx if tests.rows[i].quantity == q])
+            grid = np.linspace(v.min(), v.max(), n_grid) if v.max() > v.min() else v
+            keys.append((config, q, len(grid), grid))
+            rows += [Measurement(*config, float(g), q, 1.0, 1.0, "grid") for g in grid]
+    try:
+        values = np.asarray(jax.jit(model.predictor(TestSet(tuple(rows))))(result.params_soil))
+    except Exception:  # a plot must never lose a finished fit
+        return {}
+    out, start = {}, 0
+    for config, q, n, grid in keys:
+        out[(config, q)] = (grid, values[start:start + n])
+        start += n
+    return out
+
+
+def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
+                 start: dict | None = None, true: dict | None = None,
+                 plots: bool = True) -> dict:
+    """Write ``result.json``, ``summary.md`` and ``fit_<nose>.png`` into ``out_dir``.
+
+    ``tests`` are the rows the fit used (``result.skipped`` lists the others).  ``model``
+    (optional) draws smooth model curves across velocity when it is cheap; otherwise the model
+    is drawn at the data velocities.  Returns the JSON dictionary.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    used = tests.select([m.line not in {s["line"] for s in result.skipped} for m in tests]) \
+        if result.skipped and len(tests) != len(result.residuals) else tests
+    paths = _plots(result, used, out_dir, model) if plots else []
+    start = result.start if start is None else start
+    out = result.to_json(used, start=start, true=true)
+    out["plots"] = [os.path.basename(p) for p in paths]
+    tmp = os.path.join(out_dir, "result.json.tmp")
+    with open(tmp, "w") as fh:
+        json.dump(out, fh, indent=1, default=_default)
+    os.replace(tmp, os.path.join(out_dir, "result.json"))
+    with open(os.path.join(out_dir, "summary.md"), "w") as fh:
+        fh.write(_markdown(result, used, start, true, paths))
+    return out
+
+
+def _default(o):
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))

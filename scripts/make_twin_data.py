@@ -1,0 +1,102 @@
+"""Make the synthetic "twin" dataset ``calibrate/data/twin.csv`` (NOT measurements).
+
+The source paper shows its measurements only as figures, so the calibration ships with a twin
+experiment: the forward model run with the paper's constants (``SandParams()``), multiplicative
+Gaussian noise of ``--noise`` (default 4 %) from a fixed seed, the uncertainty column set to the
+same relative level.  Tests: flat, hemisphere and cones of half-angle 30° and 50° (R = 1 cm) at
+100–400 m/s.  Every row's ``source`` says ``synthetic-<model>-twin``.
+
+    python scripts/make_twin_data.py                    # MPM at --resolution 8 -> twin.csv
+    python scripts/make_twin_data.py --model analytic   # surrogate -> twin_analytic.csv
+
+``twin.csv`` (MPM) is the twin experiment of the full model; ``twin_analytic.csv`` is the
+self-consistent twin of the analytic surrogate (what the fast demo and tests fit).
+
+The MPM twin uses a finer resolution than the demo fit (default 8 vs 4 cells per radius), so
+that the demo does not fit its own discretisation exactly.  The analytic twin has no hemisphere
+peak force (no analytic relation for it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from calibrate.data import Measurement, TestSet  # noqa: E402
+from calibrate.model import make_model, mpm_available  # noqa: E402
+from jaxpen import SandParams  # noqa: E402
+
+VELOCITIES = (100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0)
+TESTS = (("flat", 0.0, ("peak_force", "quasi_steady_force")),
+         ("hemisphere", 0.0, ("peak_force", "quasi_steady_force")),
+         ("cone", 30.0, ("peak_force", "drag_coefficient")),
+         ("cone", 50.0, ("peak_force", "drag_coefficient")))
+RADIUS = 0.01
+
+
+def conditions(velocities=VELOCITIES):
+    return [Measurement(nose, half, RADIUS, v, q, 1.0, 1.0, "grid")
+            for nose, half, quantities in TESTS for v in velocities for q in quantities]
+
+
+def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITIES,
+         params=None, rel_uncertainty=None):
+    """The twin :class:`TestSet` (noisy values) and the noise-free values, SI.
+
+    The uncertainty column is ``rel_uncertainty × |value|`` (default: ``noise``, or 4 % for
+    noise-free data, which still need a stated uncertainty to weigh the rows)."""
+    if rel_uncertainty is None:
+        rel_uncertainty = noise if noise > 0 else 0.04
+    params = SandParams() if params is None else params
+    model = make_model(model_name, resolution=resolution if model_name == "mpm" else None)
+    rows = [m for m in conditions(velocities) if model.unsupported(m) is None]
+    clean = np.asarray(model.predictor(TestSet(tuple(rows)))(params))
+    rng = np.random.default_rng(seed)
+    noisy = clean * (1.0 + noise * rng.standard_normal(clean.shape))
+    label = f"synthetic-{model_name}-twin"
+    detail = (f"{label}: SandParams() defaults; "
+              + (f"MPM {resolution} cells/radius; " if model_name == "mpm" else "")
+              + f"{noise:.0%} noise; seed {seed}")
+    out = TestSet(tuple(Measurement(m.nose, m.half_angle_deg, m.radius, m.velocity, m.quantity,
+                                    float(y), float(rel_uncertainty * abs(y)), detail)
+                        for m, y in zip(rows, noisy)))
+    return out, clean
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=("mpm", "analytic"), default=None,
+                   help="default: mpm if jaxpen.simulate is available, else analytic")
+    p.add_argument("--resolution", type=int, default=8, help="MPM cells per radius (default 8)")
+    p.add_argument("--noise", type=float, default=0.04, help="relative noise (default 0.04)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--out", default=None,
+                   help="default calibrate/data/twin.csv (mpm) or twin_analytic.csv (analytic)")
+    a = p.parse_args(argv)
+    name = a.model or ("mpm" if mpm_available() else "analytic")
+    if a.out is None:
+        a.out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "calibrate", "data",
+                             "twin.csv" if name == "mpm" else "twin_analytic.csv")
+    t0 = time.perf_counter()
+    tests, _ = make(name, a.resolution, a.noise, a.seed)
+    comment = (f"SYNTHETIC twin data, not measurements: made by scripts/make_twin_data.py "
+               f"--model {name}" + (f" --resolution {a.resolution}" if name == "mpm" else "")
+               + f" --noise {a.noise} --seed {a.seed}\n"
+               "true constants: the paper's sand, jaxpen.SandParams() defaults "
+               "(M=2.1e9 Pa, n=1.8, A=500 m/s, B=2.4, G=150e6 Pa, alpha=0.6)")
+    tests.to_csv(a.out, header_comment=comment)
+    print(f"wrote {len(tests)} rows to {a.out} ({name}, {time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,215 @@
+"""calibrate.fit: transforms, the Jacobian against finite differences, resume = uninterrupted,
+and twin experiments with the fast surrogates (what each can identify)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibrate
+from calibrate.data import Measurement, TestSet
+from calibrate.fit import TRANSFORMS, ParameterSpace, _compiled
+from calibrate.model import Model
+from jaxpen import SandParams, soil
+
+TRUE = {k: float(getattr(SandParams(), k)) for k in ("M", "n", "A", "B", "G", "alpha")}
+START = {k: v * f for (k, v), f in zip(TRUE.items(), (1.3, 0.7, 1.3, 0.7, 1.3, 0.7))}
+
+
+class ToyModel(Model):
+    """Cheap to compile: area × loading pressure at a velocity-dependent density, plus an
+    alpha- and G-dependent term, so that all six constants matter."""
+
+    name = "toy"
+
+    def unsupported(self, m):
+        return None
+
+    def _group_predictor(self, config, quantities, velocities):
+        v = jnp.asarray(velocities)
+
+        def fn(p):
+            rho = p.rho0 * (1.0 + 0.35 * v / 400.0)   # power law, Bézier and Hugoniot
+            # distinct velocity dependences keep all six identifiable
+            return (np.pi * 1e-4 * soil.loading_pressure(rho, p)
+                    + 1e-4 * p.G * jnp.sqrt(v / 400.0) + 3e4 * p.alpha * (v / 400.0) ** 3)
+
+        return fn
+
+
+def toy_tests(noise=0.0, velocities=tuple(np.linspace(50.0, 550.0, 21))):
+    rows = tuple(Measurement("flat", 0.0, 0.01, float(v), "peak_force", 1.0, 1.0, "synthetic")
+                 for v in velocities)
+    clean = np.asarray(ToyModel().predictor(TestSet(rows))(SandParams()))
+    y = clean * (1 + noise * np.random.default_rng(1).standard_normal(clean.shape))
+    return TestSet(tuple(Measurement(m.nose, 0.0, 0.01, m.velocity, m.quantity, float(a),
+                                     float(0.03 * a), "synthetic") for m, a in zip(rows, y)))
+
+
+@pytest.mark.parametrize("name", sorted(TRANSFORMS))
+def test_transforms_round_trip(name):
+    space = ParameterSpace([name])
+    base = float(getattr(space.base, name))
+    spec = space.specs[name]
+    values = [base * f for f in (0.2, 1.0, 3.0)] if spec[0] == "log" else list(
+        spec[1] + (spec[2] - spec[1]) * np.array([1e-3, 0.37, 0.999]))
+    if base == 0:  # cohesion: default 0 is outside a log transform
+        values = [1e3, 1e5, 1e7]
+    for x in values:
+        u = space.to_unconstrained({name: x})
+        back = float(space.to_physical(jnp.asarray(u))[name])
+        assert back == pytest.approx(x, rel=1e-10)
+        assert float(space.to_unconstrained({name: back})[0]) == pytest.approx(u[0], abs=1e-8)
+    if spec[0] == "logit":
+        with pytest.raises(ValueError, match="outside the fitting bounds"):
+            space.to_unconstrained({name: spec[2] + 1.0})
+    # every u maps into the physical range
+    for u in (-30.0, 0.0, 30.0):
+        x = float(space.to_physical(jnp.array([u]))[name])
+        assert x > 0 if spec[0] == "log" else spec[1] <= x <= spec[2]
+
+
+def test_B_is_capped_below_the_hugoniot_singularity():
+    space = ParameterSpace(["B"], base=SandParams(rho4=2500.0))
+    eps4 = 1 - 1760.0 / 2500.0
+    assert space.specs["B"][2] == pytest.approx(0.98 / eps4)
+
+
+PISTON_VELOCITIES = (100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0)
+
+
+def piston_twin():
+    """Noise-free flat-nose peaks of the paper's sand (piston model), 4 % stated uncertainty."""
+    rows = tuple(Measurement("flat", 0.0, 0.01, v, "peak_force", 1.0, 1.0, "synthetic")
+                 for v in PISTON_VELOCITIES)
+    y = np.asarray(jax.jit(calibrate.make_model("piston").predictor(TestSet(rows)))(SandParams()))
+    return TestSet(tuple(Measurement("flat", 0.0, 0.01, m.velocity, m.quantity, float(a),
+                                     float(0.04 * a), "synthetic") for m, a in zip(rows, y)))
+
+
+@pytest.mark.parametrize("model,names", [
+    ("toy", calibrate.DEFAULT_FREE),
+    ("piston", ("A", "B")),
+    ("piston", ("M", "n", "G", "alpha"))])
+def test_fit_jacobian_equals_central_differences(model, names):
+    """The jacfwd Jacobian the fit uses (in the transformed space u) against central
+    differences of the same jitted residual function, all six constants free."""
+    # (the piston case uses the data of the identifiability test below: one compilation)
+    tests = toy_tests() if model == "toy" else piston_twin()
+    m = ToyModel() if model == "toy" else calibrate.make_model("piston")
+    space = ParameterSpace(calibrate.DEFAULT_FREE)
+    _, _, res, jac = _compiled(tests, m, space)
+    u = jnp.asarray(space.to_unconstrained(START))
+    _, J = jac(u)
+    J = np.asarray(J)
+    h = 1e-5
+    for i, name in enumerate(space.free):
+        if name not in names:
+            continue
+        e = jnp.zeros_like(u).at[i].set(h)
+        fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
+        scale = np.max(np.abs(J[:, i])) + 1e-300
+        assert np.max(np.abs(J[:, i] - fd)) / scale < 2e-5, name
+
+
+def test_noise_free_toy_twin_recovers_all_six_tightly():
+    r = calibrate.fit(toy_tests(), ToyModel(), start=START, progress=False, max_iter=100)
+    for k, v in TRUE.items():
+        assert r.params[k] == pytest.approx(v, rel=1e-7), k
+    assert r.converged
+
+
+@pytest.mark.parametrize("optimizer,k,total", [("lm", 3, 40), ("adam", 7, 25), ("lbfgs", 4, 12)])
+def test_resume_equals_an_uninterrupted_run(tmp_path, optimizer, k, total):
+    tests = toy_tests(noise=0.03)
+    kw = dict(model=ToyModel(), start=START, optimizer=optimizer, progress=False)
+    full = calibrate.fit(tests, max_iter=total, state_dir=str(tmp_path / "full"), **kw)
+
+    # "interrupt" after k saved iterations (an exception from inside the loop) ...
+    class Stop(Exception):
+        pass
+
+    def stop_at_k(it, u, loss):
+        if it == k:
+            raise Stop
+
+    with pytest.raises(Stop):
+        calibrate.fit(tests, max_iter=total, state_dir=str(tmp_path / "cut"), callback=stop_at_k,
+                      **kw)
+    saved = json.loads((tmp_path / "cut" / "fit_state.json").read_text())
+    assert saved["iteration"] == k
+    # ... and resume
+    resumed = calibrate.fit(tests, max_iter=total, state_dir=str(tmp_path / "cut"), resume=True,
+                            **kw)
+    assert resumed.iterations == full.iterations
+    np.testing.assert_allclose(resumed.u, full.u, rtol=1e-12, atol=1e-14)
+    assert resumed.loss == pytest.approx(full.loss, rel=1e-12)
+
+
+def test_resume_refuses_the_state_of_another_fit(tmp_path):
+    tests = toy_tests()
+    calibrate.fit(tests, ToyModel(), free=("A", "B"), max_iter=2, state_dir=str(tmp_path),
+                  progress=False)
+    with pytest.raises(calibrate.StateMismatch):
+        calibrate.fit(tests, ToyModel(), free=("A", "n"), state_dir=str(tmp_path), resume=True,
+                      progress=False)
+
+
+def test_piston_twin_identifies_A_B_n_only():
+    """Flat-nose peaks (1D shock) at 100–400 m/s: the shock states lie on the Bézier junction
+    and the Hugoniot, so A, B and (through the junction's start) n are identified; M, G and
+    alpha are not (sensitivities ≲ 0.05 of the data's stated 4 % uncertainty)."""
+    tests = piston_twin()
+    model = calibrate.make_model("piston")
+    r = calibrate.fit(tests, model, free=("A", "B", "n"), start=START, progress=False,
+                      max_iter=50)
+    for k in ("A", "B", "n"):
+        assert r.params[k] == pytest.approx(TRUE[k], rel=1e-7), k
+    assert not r.undetermined
+    # With all six free, the near-null directions of the scaled Jacobian (singular value < 1:
+    # worse than ±100 % at the stated 4 %) are made of M, G and alpha, never of A or B
+    # (though the marginal errors of A and B then grow, through their correlation).
+    r6 = calibrate.fit(tests, model, start=TRUE, progress=False, max_iter=0)
+    named = {c for d in r6.undetermined if d["singular_value"] is not None
+             for c in d["constants"]}
+    assert {"M", "G", "alpha"} <= named and not {"A", "B"} & named
+
+
+def test_analytic_twin_bundled_noisy_data():
+    """The bundled surrogate twin (twin_analytic.csv, 4 % noise) with the analytic model: alpha (from the quasi-steady
+    (3.1) forces) and A, B, n (peaks, cone drag) are recovered within 3 standard errors; M and G
+    are reported undetermined when freed."""
+    tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
+    assert all(m.source.startswith("synthetic-analytic-twin") for m in tests)
+    r = calibrate.fit(tests, "analytic", free=("n", "A", "B", "alpha"), start=START,
+                      progress=False, max_iter=60)
+    assert r.converged
+    for k in ("n", "A", "B", "alpha"):
+        assert abs(r.params[k] - TRUE[k]) < 3 * r.stderr[k], (k, r.params[k], r.stderr[k])
+    assert r.stderr["alpha"] / TRUE["alpha"] < 0.03
+    assert 0.5 < r.chi2_reduced < 2.0
+
+
+@pytest.mark.skipif(not calibrate.mpm_available(), reason="jaxpen.simulate not available")
+def test_mpm_model_predicts_and_differentiates_a_tiny_case():
+    model = calibrate.make_model("mpm", resolution=2, max_duration=40e-6)
+    rows = tuple(Measurement("flat", 0.0, 0.01, v, q, 1.0, 1.0, "grid")
+                 for v in (200.0, 300.0) for q in ("peak_force", "quasi_steady_force"))
+    tests = TestSet(rows)
+    space = ParameterSpace(("A", "alpha"))
+    _, _, res, jac = _compiled(tests, model, space)
+    u = jnp.asarray(space.to_unconstrained(SandParams()))
+    r, J = jac(u)
+    assert np.all(np.isfinite(np.asarray(J)))
+    values = -np.asarray(r) + 1.0  # residual = (1 - model)/1
+    assert np.all(values > 1e3)    # forces of kN order
+    h = 1e-4
+    e = jnp.array([h, 0.0])
+    fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
+    # peaks: tight; quasi-steady means at this 2-cells-per-radius toy resolution are less
+    # smooth in A (measured 2.5 % at 300 m/s), checked loosely
+    peak = np.array([m.quantity == "peak_force" for m in rows])
+    np.testing.assert_allclose(np.asarray(J)[peak, 0], fd[peak], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(J)[~peak, 0], fd[~peak], rtol=0.1)
