@@ -86,6 +86,10 @@ def _build_parser():
     s.add_argument("--velocity", type=_positive_float, default=276.0, help="impact velocity, m/s")
     s.add_argument("--json", help="write the numbers to this JSON file")
     s.add_argument("--plot", help="write the force history to this PNG")
+    s.add_argument("--vtk", metavar="DIR",
+                   help="write particle snapshots (ParaView .vtu files and a .pvd series) here")
+    s.add_argument("--snapshots", type=int, default=6,
+                   help="number of evenly spaced particle snapshots for --vtk")
     w = sub.add_parser("sweep", help="a vmapped sweep over impact velocities")
     _common(w)
     w.add_argument("--velocities", type=_velocity_list, required=True,
@@ -95,7 +99,7 @@ def _build_parser():
     return parser
 
 
-def _config(args, max_velocity):
+def _config(args, max_velocity, snapshot_times=()):
     from . import problems
     from .drives import ConstantVelocity, FreeFlight
     from .rod import MeasuringRod
@@ -107,6 +111,7 @@ def _config(args, max_velocity):
     # the presets' geometry, with the drive chosen here (any SimConfig field overrides)
     return problems.constant_rate(nose, drive=drive, cells_per_radius=args.cells_per_radius,
                                   duration=args.duration, max_velocity=max_velocity,
+                                  snapshot_times=tuple(snapshot_times),
                                   dtype="float32" if args.float32 else "float64")
 
 
@@ -148,7 +153,10 @@ def _run_simulate(args):
     from .simulation import simulate
     from .soil import SandParams
 
-    cfg = _config(args, max_velocity=args.velocity)
+    if args.vtk and args.snapshots < 1:
+        raise ValueError(f"--snapshots must be >= 1 (got {args.snapshots})")
+    times = (np.linspace(0.0, args.duration, args.snapshots + 1)[1:] if args.vtk else ())
+    cfg = _config(args, max_velocity=args.velocity, snapshot_times=times)
     params = SandParams()
     started = time.perf_counter()
     result = simulate(cfg, params, args.velocity, args.friction, progress=True)
@@ -183,6 +191,13 @@ def _run_simulate(args):
             json.dump(record, fh, indent=2)
     if args.plot:
         _plot_history(result, width, args.plot)
+    if args.vtk:
+        from .vtk import write_series
+        snap = result.snapshots
+        files = write_series(args.vtk, snap.t, snap.r, snap.z, density=snap.density,
+                             pressure=snap.pressure, velocity=snap.velocity)
+        print(f"  wrote {len(files) - 1} particle snapshots to {args.vtk} "
+              f"(open {files[-1]} in ParaView)")
     jax.block_until_ready(result.force)
     if unstable:
         sys.stderr.write("jaxpen: warning: the run went unstable (NaN or CFL > 1); its numbers "

@@ -293,13 +293,17 @@ def test_piston_shock_gradients_where_the_cap_releases_early():
     d sigma / d alpha at these constants, 30 % off the paper's)."""
     import equinox as eqx
 
+    names = ("M", "n", "G", "alpha")
     base = SandParams().replace(M=2.73e9, n=1.26, A=650.0, B=1.68, G=195e6, alpha=0.42)
-    for name in ("M", "n", "G", "alpha"):
-        x0 = float(getattr(base, name))
+    theta0 = jnp.array([float(getattr(base, k)) for k in names])
 
-        def f(x, name=name):
-            return analytic.piston_shock(276.0, eqx.tree_at(lambda p: getattr(p, name), base, x)).stress
+    @jax.jit
+    def stress(theta):
+        q = eqx.tree_at(lambda p: [getattr(p, k) for k in names], base, list(theta))
+        return analytic.piston_shock(276.0, q).stress
 
-        h = 1e-5 * x0
-        fd = (f(x0 + h) - f(x0 - h)) / (2 * h)
-        np.testing.assert_allclose(jax.grad(f)(jnp.asarray(x0)), fd, rtol=1e-4)
+    jac = jax.jacfwd(stress)(theta0)  # one compilation for the four constants
+    for i in range(len(names)):
+        step = jnp.zeros(4).at[i].set(1e-5 * theta0[i])
+        fd = (stress(theta0 + step) - stress(theta0 - step)) / (2 * step[i])
+        np.testing.assert_allclose(jac[i], fd, rtol=1e-4, err_msg=names[i])

@@ -28,6 +28,19 @@ def test_simulate_writes_json(tmp_path, capsys):
     assert "peak force" in capsys.readouterr().out
 
 
+def test_simulate_vtk_snapshots(tmp_path):
+    import meshio
+
+    code = main(["simulate", "--nose", "flat", "--velocity", "276", *FAST, "--vtk",
+                 str(tmp_path / "vtk"), "--snapshots", "2"])
+    assert code == 0
+    files = sorted((tmp_path / "vtk").glob("*.vtu"))
+    assert len(files) == 2 and (tmp_path / "vtk" / "particles.pvd").exists()
+    mesh = meshio.read(files[-1])
+    assert {"density", "pressure", "velocity"} <= set(mesh.point_data)
+    assert mesh.point_data["density"].max() > 1760.0  # the nose compacted the sand
+
+
 def test_sweep_writes_csv(tmp_path):
     out = tmp_path / "sweep.csv"
     code = main(["sweep", "--nose", "flat", "--velocities", "150,250", *FAST, "--csv", str(out),
