@@ -23,7 +23,12 @@ SCRIPT = textwrap.dedent("""
     rho = jnp.linspace(1800.0, 2290.0, 7)  # odd: exercises the padding
     out = sharded_vmap(f, in_axes=(0, None))(rho, SandParams())
     even = sharded_vmap(f, in_axes=(0, None))(jnp.linspace(1800.0, 2290.0, 8), SandParams())
-    print(json.dumps({"out": [float(x) for x in out],
+    import jaxpen
+    from jaxpen import problems, signals
+    cfg = problems.inverse_experiment("flat", cells_per_radius=3, duration=10e-6)
+    peak = sharded_vmap(lambda v: signals.peak_force(jaxpen.simulate(cfg, velocity=v)))(
+        jnp.array([150.0, 200.0, 276.0]))
+    print(json.dumps({"out": [float(x) for x in out], "peak": [float(x) for x in peak],
                       "shards": len(even.sharding.device_set)}))
 """)
 
@@ -39,6 +44,12 @@ def test_sharded_equals_single_device():
     ref = soil.pressure(rho, 2300.0, SandParams())
     np.testing.assert_allclose(got["out"], np.asarray(ref), rtol=1e-14)
     assert got["shards"] == 2  # the batch really was laid over both devices
+    # a sharded velocity sweep of the solver equals the single-device runs
+    import jaxpen
+    from jaxpen import problems, signals
+    cfg = problems.inverse_experiment("flat", cells_per_radius=3, duration=10e-6)
+    single = [float(signals.peak_force(jaxpen.simulate(cfg, velocity=v))) for v in (150.0, 200.0, 276.0)]
+    np.testing.assert_allclose(got["peak"], single, rtol=1e-10)
 
 
 def test_sharded_vmap_single_device_and_errors():
