@@ -60,7 +60,7 @@ def _deviator_cap(y, params):
     with ``k = yield_shear_stress(p)``, i.e. ``(2/3)(2 alpha p + b)`` without a yield cap; its
     derivative ``dq_cap/dy`` in closed form; and ``p`` (Pa)."""
     rho = params.rho0 * jnp.exp(y)
-    p, dp_drho = soil._loading(rho, params)
+    p, dp_drho = soil.loading_curve(rho, params)
     cap = 2.0 / np.sqrt(3.0) * soil.yield_shear_stress(p, params)
     raw = 2.0 * params.alpha * p + params.cohesion
     active = (raw > 0) & (raw / np.sqrt(3.0) < params.yield_cap)
@@ -161,7 +161,7 @@ def uniaxial_stress(rho: ArrayLike, params: SandParams) -> Array:
         :func:`jaxpen.soil.loading_pressure` and ``q = |s_zz|`` is :func:`uniaxial_deviator`.
     """
     rho = jnp.asarray(rho, dtype=jnp.result_type(float))
-    soil._maybe_check(rho, params)  # clear error past the Hugoniot's safe strain (concrete only)
+    soil.check_density_if_concrete(rho, params)  # clear error past the Hugoniot's safe strain (concrete only)
     return _uniaxial_stress_jit(rho, params)
 
 
@@ -267,7 +267,7 @@ _piston_shock_batch = jax.jit(jax.vmap(_piston_shock_scalar, in_axes=(0, None)))
 
 def _loading_residual(rho, args):
     p_target, params = args
-    return soil._loading(rho, params)[0] - p_target
+    return soil.loading_curve(rho, params)[0] - p_target
 
 
 def loading_density(pressure: ArrayLike, params: SandParams) -> Array:

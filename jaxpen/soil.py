@@ -35,6 +35,7 @@ __all__ = [
     "SandParams",
     "loading_pressure",
     "loading_slope",
+    "loading_curve",
     "pressure",
     "sound_speed",
     "two_segment_unloading",
@@ -45,6 +46,7 @@ __all__ = [
     "deviator_update",
     "hugoniot_limit_density",
     "check_density",
+    "check_density_if_concrete",
     "bezier_control_points",
     "HUGONIOT_LIMIT_FRACTION",
 ]
@@ -280,13 +282,21 @@ def loading_pressure(rho: ArrayLike, params: SandParams) -> Array:
         ``HUGONIOT_LIMIT_FRACTION / B`` the curve continues along its tangent (documented
         limiter); called with concrete arrays outside jit, such densities raise ``ValueError``.
     """
-    _maybe_check(rho, params)
+    check_density_if_concrete(rho, params)
     return _loading(rho, params)[0]
 
 
 def loading_slope(rho: ArrayLike, params: SandParams) -> Array:
     """``df/drho`` on the loading curve, m²/s² (the square of the loading sound speed)."""
     return _loading(rho, params)[1]
+
+
+def loading_curve(rho: ArrayLike, params: SandParams) -> tuple[Array, Array]:
+    """``(f(rho), df/drho)`` in one evaluation (Pa, m²/s²), for solvers that need both.
+
+    No density check (use inside jit; the Hugoniot limiter applies past its safe strain).
+    """
+    return _loading(rho, params)
 
 
 def hugoniot_limit_density(params: SandParams) -> Array:
@@ -305,7 +315,8 @@ def check_density(rho, params: SandParams) -> None:
             f"singular at eps = 1/B). Lower the impact velocity or use a smaller B.")
 
 
-def _maybe_check(rho, params):
+def check_density_if_concrete(rho, params) -> None:
+    """:func:`check_density` when ``rho`` and the constants are concrete; nothing under jit."""
     if isinstance(rho, jax.core.Tracer) or any(
             isinstance(x, jax.core.Tracer) for x in (params.rho0, params.B)):
         return

@@ -31,11 +31,7 @@ def _soil_pressure(rho, rho_max_old, p_max_old, slope_max_old, params):
     instead of being re-evaluated: the curve is then evaluated once per particle and step,
     which halves the cost of the soil model (its Bézier root solve dominates the step).
     """
-    loading_fn = getattr(soil, "_loading", None)
-    if loading_fn is not None:
-        p_load, s_load = loading_fn(rho, params)
-    else:  # pragma: no cover - public, twice as costly
-        p_load, s_load = soil.loading_pressure(rho, params), soil.loading_slope(rho, params)
+    p_load, s_load = soil.loading_curve(rho, params)
     loading = rho >= rho_max_old
     rho_max = jnp.where(loading, rho, rho_max_old)
     p_max = jnp.where(loading, p_load, p_max_old)
