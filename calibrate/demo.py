@@ -12,7 +12,7 @@ Model choice (``--model`` or the environment variable ``JAXPEN_DEMO_MODEL``):
 * ``analytic`` (default): the paper's closed forms fitted to ``twin_analytic.csv`` (the
   surrogate's own twin, so the truth is recoverable up to noise) — about a minute on 2 cores;
 * ``mpm``: the MPM solver at ``--resolution`` (default 4 cells per radius) fitted to the MPM
-  twin ``twin.csv`` (made at 8 cells per radius) at 100, 250, 400 m/s: the gap between the
+  twin ``twin.csv`` (made at 6 cells per radius, see its header) at 100, 250, 400 m/s: the gap between the
   two resolutions shows up as a bias of the fitted constants.  Slow on a CPU: measured on 2
   cores, the forward runs of the 3 flat-nose tests took 17 s and their 6-tangent Jacobian
   240 s (with compilation), so one LM iteration over the 4 noses is ~15 min — use a GPU;

@@ -7,6 +7,7 @@ same relative level.  Tests: flat, hemisphere and cones of half-angle 30° and 5
 100–400 m/s.  Every row's ``source`` says ``synthetic-<model>-twin``.
 
     python scripts/make_twin_data.py                    # MPM at --resolution 8 -> twin.csv
+                                                        # (the shipped twin.csv: --resolution 6, 816 s)
     python scripts/make_twin_data.py --model analytic   # surrogate -> twin_analytic.csv
 
 ``twin.csv`` (MPM) is the twin experiment of the full model; ``twin_analytic.csv`` is the
