@@ -70,7 +70,7 @@ from jaxpen import SandParams, analytic, problems, signals
 params = SandParams()
 # smoke: a few cells per radius and a short window, so CI checks that the notebook runs;
 # full: the resolution of the figures in docs/figures/.
-CPR = 3 if SMOKE else 10
+CPR = 3 if SMOKE else 8
 DURATION = 30e-6 if SMOKE else 150e-6
 """
 
@@ -161,8 +161,8 @@ t_star = H / 225.0
 dur = min(DURATION, 2.2 * t_star) if SMOKE else max(DURATION, 2.2 * t_star)
 runs = {}
 for c0 in (200.0, 2000.0):
-    for label, maker in (("constant", lambda: problems.constant_rate("cone", cells_per_radius=CPR, duration=dur)),
-                         ("44 g", lambda: problems.free_flight("cone", 0.044, cells_per_radius=CPR, duration=dur))):
+    for label, maker in (("constant", lambda: problems.constant_rate("cone", cells_per_radius=CPR, duration=dur, pressure_bins=16)),
+                         ("44 g", lambda: problems.free_flight("cone", 0.044, cells_per_radius=CPR, duration=dur, pressure_bins=16))):
         runs[(c0, label)] = jaxpen.simulate(maker(), params.replace(c0=c0), 225.0, 0.3).check()
 fig, ax = plt.subplots(figsize=(7, 4))
 for (c0, label), r in runs.items():
@@ -172,14 +172,15 @@ ax.set_xlabel("t / t*"); ax.set_ylabel("F / (½ρ0V²πR²)"); ax.grid(alpha=0.3
 save(fig, "fig8_cone_force_time.png")"""),
     new_code_cell("""\
 r = runs[(200.0, "constant")]
-if r.contact_pressure is not None:
+assert r.contact_pressure is not None
+if True:
     fig, ax = plt.subplots(figsize=(7, 4))
     for (c0, label), res in runs.items():
         cp = res.contact_pressure
         k = int(np.argmin(np.abs(np.asarray(res.t) - min(2 * t_star, float(res.t[-1])))))
-        ax.plot(cp.distance / H, cp.pressure[k] / (0.5 * 1760 * 225.0**2),
+        ax.plot(cp.distance / H, cp.dimensionless()[k],
                 "-" if c0 == 200 else "--", label=f"{label}, c0 = {c0:g} m/s")
-    ax.set_xlabel("distance from the vertex along the axis / H"); ax.set_ylabel("p / (½ρ0V²)")
+    ax.set_xlabel("arc length along the generatrix from the vertex / H"); ax.set_ylabel("p / (½ρ0V²)")
     ax.grid(alpha=0.3); ax.legend(fontsize=8)
     save(fig, "fig6_cone_contact_pressure.png")"""),
     new_code_cell("""\
@@ -265,6 +266,8 @@ save(fig, "sensitivity.png")"""),
 def main():
     os.makedirs(OUT, exist_ok=True)
     for name, cells in NOTEBOOKS.items():
+        for i, cell in enumerate(cells):
+            cell["id"] = f"{name}-{i}"  # stable ids: a rebuild changes only what changed
         nb = new_notebook(cells=cells, metadata={
             "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"},
             "language_info": {"name": "python"}})
