@@ -29,7 +29,7 @@ def measure(cfg, params, velocity, friction=0.0):
     out = {
         "peak_force": float(signals.peak_force(r)),
         "quasi_steady_force": float(signals.quasi_steady_force(r)),
-        "drag_coefficient": float(signals.window_mean(r, signals.drag_coefficient(r, width=2e-6))),
+        "drag_coefficient": float(signals.quasi_steady_drag_coefficient(r)),
         "unstable": bool(r.unstable.any()),
         "max_cfl": float(r.max_cfl.max()),
         "seconds": time.perf_counter() - t0,

@@ -239,7 +239,7 @@ class MPMModel(Model):
         def quantities_of(result):
             peak = signals.peak_force(result, width=width)
             qs = signals.quasi_steady_force(result, width=width)
-            cx = signals.window_mean(result, signals.drag_coefficient(result, width=width))
+            cx = signals.quasi_steady_drag_coefficient(result, width=width)
             return peak, qs, cx
 
         def fn(params):

@@ -7,6 +7,9 @@ Each prints the peak force (smooth maximum of the Gaussian-filtered force, with 
 width), the quasi-steady force and the drag coefficient beside the paper's analytic estimates.
 Bad input: one line on stderr and exit code 2.  A run that went unstable is reported and exits
 with code 3 (its numbers are still written, flagged ``"unstable": true``).
+
+JAX and the solver are imported inside each command, not at the top, so that ``--help`` and
+bad-input errors answer at once.
 """
 
 from __future__ import annotations
@@ -123,8 +126,7 @@ def _measure(result, width):
     peak = signals.peak_force(result, **kw)
     peak_hard = signals.peak_force(result, hard=True, **kw)
     qs = signals.quasi_steady_force(result, **kw)
-    cx = signals.window_mean(result, signals.drag_coefficient(result, width=kw.get(
-        "width", signals.DEFAULT_FILTER_WIDTH)))
+    cx = signals.quasi_steady_drag_coefficient(result, **kw)
     return peak, peak_hard, qs, cx
 
 
@@ -147,9 +149,9 @@ def _analytic(args, velocity, params):
 
 
 def _run_simulate(args):
-    import jax
     import numpy as np
 
+    from . import signals
     from .simulation import simulate
     from .soil import SandParams
 
@@ -163,7 +165,6 @@ def _run_simulate(args):
     peak, peak_hard, qs, cx = (float(x) for x in _measure(result, args.filter_width))
     elapsed = time.perf_counter() - started
     unstable = bool(np.asarray(result.unstable).any())
-    from . import signals
     width = args.filter_width or signals.DEFAULT_FILTER_WIDTH
     record = {
         "nose": args.nose, "half_angle_deg": args.half_angle if args.nose == "cone" else None,
@@ -198,7 +199,6 @@ def _run_simulate(args):
                              pressure=snap.pressure, velocity=snap.velocity)
         print(f"  wrote {len(files) - 1} particle snapshots to {args.vtk} "
               f"(open {files[-1]} in ParaView)")
-    jax.block_until_ready(result.force)
     if unstable:
         sys.stderr.write("jaxpen: warning: the run went unstable (NaN or CFL > 1); its numbers "
                          "are not trustworthy — lower the CFL factor or raise the resolution\n")

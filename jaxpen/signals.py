@@ -18,6 +18,7 @@ Functions:
 * :func:`peak_force` — smooth (or hard) maximum of the filtered force, N.
 * :func:`quasi_steady_force` — mean filtered force over a depth window with smooth edges, N.
 * :func:`drag_coefficient` — ``Cx(t) = F / (½ ρ0 V² π r²)`` with the immersed radius ``r(t)``.
+* :func:`quasi_steady_drag_coefficient` — the depth-window mean of ``Cx(t)``.
 * :func:`window_mean` — the depth-window mean of any per-sample signal (used by the two above).
 * :func:`default_window` — the default depth window of a nose, m.
 """
@@ -35,6 +36,7 @@ __all__ = [
     "peak_force",
     "quasi_steady_force",
     "drag_coefficient",
+    "quasi_steady_drag_coefficient",
     "window_mean",
     "default_window",
 ]
@@ -185,3 +187,11 @@ def drag_coefficient(result, width: ArrayLike | None = None) -> Float[Array, " n
     q = 0.5 * jnp.asarray(result.rho0) * v * v * jnp.pi * r * r
     ok = q > 0
     return jnp.where(ok, force / jnp.where(ok, q, 1.0), 0.0)
+
+
+def quasi_steady_drag_coefficient(result, window=None, width: ArrayLike = DEFAULT_FILTER_WIDTH
+                                  ) -> Float[Array, ""]:
+    """Drag coefficient of the quasi-steady stage: the depth-window mean (see
+    :func:`window_mean`, default window :func:`default_window`) of ``drag_coefficient(result,
+    width)`` — Cx of the filtered force, dimensionless."""
+    return window_mean(result, drag_coefficient(result, width), window)

@@ -194,7 +194,7 @@ for half_angle, style in ((30.0, "-"), (50.0, "--")):
                                  max_velocity=float(velocities.max()))
     batch = jax.vmap(lambda v: jaxpen.simulate(cfg, params, v, 0.3))(velocities)
     assert not bool(batch.unstable.any())
-    cx = jax.vmap(lambda res: signals.window_mean(res, signals.drag_coefficient(res, width=2e-6)))(batch)
+    cx = jax.vmap(signals.quasi_steady_drag_coefficient)(batch)
     ax.plot(velocities, cx, "ko" + style, label=f"MPM, 2β = {2 * half_angle:g}°")
     for method, c in (("seed", "C0"), ("refined", "C3")):
         ax.plot(vv, analytic.cone_drag_coefficient(vv, half_angle, params, method=method),
