@@ -184,14 +184,16 @@ if True:
     ax.grid(alpha=0.3); ax.legend(fontsize=8)
     save(fig, "fig6_cone_contact_pressure.png")"""),
     new_code_cell("""\
-velocities = jnp.array([150.0, 300.0] if SMOKE else [100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0])
+velocities = jnp.array([150.0, 300.0] if SMOKE else [150.0, 200.0, 250.0, 300.0, 350.0, 400.0])
 fig, ax = plt.subplots(figsize=(7, 4))
 vv = jnp.linspace(100.0, 400.0, 40)
 for half_angle, style in ((30.0, "-"), (50.0, "--")):
     L = R / np.tan(np.radians(half_angle))
+    # long enough for the slowest run to immerse the nose and travel one diameter more
+    dur = DURATION if SMOKE else max(DURATION, 1.1 * (L + 2 * R) / float(velocities.min()))
     cfg = problems.constant_rate("cone", half_angle_deg=half_angle, cells_per_radius=CPR,
-                                 duration=DURATION if SMOKE else max(DURATION, 1.2 * (L + 4 * R) / 100.0),
-                                 max_velocity=float(velocities.max()))
+                                 duration=dur, max_velocity=float(velocities.max()),
+                                 soil_depth=max(0.12, float(velocities.max()) * dur + 4 * R))
     batch = jax.vmap(lambda v: jaxpen.simulate(cfg, params, v, 0.3))(velocities)
     assert not bool(batch.unstable.any())
     cx = jax.vmap(signals.quasi_steady_drag_coefficient)(batch)
