@@ -22,6 +22,16 @@ from .drives import AbstractDrive, ConstantVelocity
 __all__ = ["SimConfig"]
 
 
+def _static_float(x):
+    """Plain Python float for a static field: a NumPy or JAX scalar would hash by identity
+    (a recompile per new object) and makes equinox warn; non-numbers are left for
+    :meth:`SimConfig.validate` to report."""
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return x
+
+
 class SimConfig(eqx.Module):
     """Static configuration of a run (hashable; defaults fit the source paper's 20 mm rod).
 
@@ -64,20 +74,21 @@ class SimConfig(eqx.Module):
     nose: AbstractNose = eqx.field(static=True, default=FlatNose(0.01))
     drive: AbstractDrive = eqx.field(static=True, default=ConstantVelocity())
     cells_per_radius: int = eqx.field(static=True, default=10)
-    container_radius: float = eqx.field(static=True, default=0.04)
-    soil_depth: float = eqx.field(static=True, default=0.12)
-    headroom: float = eqx.field(static=True, default=0.02)
-    duration: float = eqx.field(static=True, default=150e-6)
-    output_interval: float = eqx.field(static=True, default=1e-6)
+    container_radius: float = eqx.field(static=True, default=0.04, converter=_static_float)
+    soil_depth: float = eqx.field(static=True, default=0.12, converter=_static_float)
+    headroom: float = eqx.field(static=True, default=0.02, converter=_static_float)
+    duration: float = eqx.field(static=True, default=150e-6, converter=_static_float)
+    output_interval: float = eqx.field(static=True, default=1e-6, converter=_static_float)
     particles_per_cell: int = eqx.field(static=True, default=2)
-    dt: float | None = eqx.field(static=True, default=None)
-    max_velocity: float = eqx.field(static=True, default=300.0)
-    cfl: float = eqx.field(static=True, default=0.5)
-    viscosity_linear: float = eqx.field(static=True, default=0.5)
-    viscosity_quadratic: float = eqx.field(static=True, default=2.0)
-    contact_band: float = eqx.field(static=True, default=1.0)
+    dt: float | None = eqx.field(static=True, default=None,
+                                 converter=lambda x: None if x is None else _static_float(x))
+    max_velocity: float = eqx.field(static=True, default=300.0, converter=_static_float)
+    cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
+    viscosity_linear: float = eqx.field(static=True, default=0.5, converter=_static_float)
+    viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
+    contact_band: float = eqx.field(static=True, default=1.0, converter=_static_float)
     apic: bool = eqx.field(static=True, default=True)
-    flip: float = eqx.field(static=True, default=0.95)
+    flip: float = eqx.field(static=True, default=0.95, converter=_static_float)
     dtype: str = eqx.field(static=True, default="float64")
     pressure_bins: int = eqx.field(static=True, default=0)
     snapshot_times: tuple[float, ...] = eqx.field(

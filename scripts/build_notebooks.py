@@ -214,7 +214,8 @@ NOTEBOOKS["05_calibration"] = [
     new_code_cell("""\
 import calibrate
 from jaxpen import SandParams
-tests = calibrate.load_tests(calibrate.data_path("twin.csv"))
+# the analytic surrogate's own twin: the truth is recoverable up to the noise
+tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
 true = SandParams()
 free = ("M", "n", "A", "B", "G", "alpha")
 start = {k: float(getattr(true, k)) * (1.3 if i % 2 == 0 else 0.7) for i, k in enumerate(free)}
@@ -223,6 +224,17 @@ result = calibrate.fit(tests, model="analytic", free=free, start=start, max_iter
 for k in free:
     print(f"{k:6s} true {float(getattr(true, k)):12.5g}  start {start[k]:12.5g}  "
           f"fitted {result.params[k]:12.5g} ± {result.stderr[k]:.2g}")"""),
+    new_markdown_cell("The same surrogate fitted to the **MPM** twin (`twin.csv`, the solver at 6 cells "
+                      "per radius) cannot recover the truth: the paper's analytic relations are not the "
+                      "solver (its quasi-steady force is ≈ 1.45 × (3.1) at 10 cells per radius), so the "
+                      "fitted constants absorb the model-form difference. Calibrate with `model=\"mpm\"` "
+                      "(slow on a CPU) to fit the solver itself."),
+    new_code_cell("""\
+mpm_twin = calibrate.load_tests(calibrate.data_path("twin.csv"))
+biased = calibrate.fit(mpm_twin, model="analytic", free=free, start=start, max_iter=5 if SMOKE else 40,
+                       progress=False)
+for k in free:
+    print(f"{k:6s} true {float(getattr(true, k)):12.5g}  fitted to the MPM twin {biased.params[k]:12.5g}")"""),
     new_markdown_cell("To fit your own tests, copy `calibrate/data/template.csv`, fill in one row "
                       "per measured quantity (SI units), then run\n\n"
                       "```\njaxpen-calibrate my_tests.csv --free M,n,A,B,G,alpha --model analytic --out fit/\n"
