@@ -7,21 +7,26 @@ Example::
     jaxpen-calibrate fig9_cone30_peak.csv --nose cone --half-angle 30 \\
         --quantity peak_force --uncertainty 10% --source "digitised, Fig. 9" --model analytic
 
-Bad input (unreadable file, bad rows, unknown constants, a state of another fit) prints one
-line per problem to stderr and exits with status 2; nothing is fitted.
+Bad input (unreadable file, bad rows, unknown or repeated constants, an option given twice,
+an option that does not apply to the model, an output folder that cannot be written, a state
+of another fit or a corrupted one) prints one line per problem to stderr and exits with status
+2; nothing is fitted.  With ``--model mpm`` the cost of one Jacobian evaluation is printed, and
+a fit over the memory budget is refused unless ``--force``.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
+
+from jaxpen import validation
 
 __all__ = ["main", "parse_args"]
 
 
 def _parser():
-    p = argparse.ArgumentParser(
+    num = validation.arg_number
+    p = validation.OneLineParser(
         prog="jaxpen-calibrate",
         description="Fit Grigoryan's sand constants to measured peak / quasi-steady forces.")
     p.add_argument("data", help="CSV of tests (columns: nose, half_angle_deg, velocity, quantity, "
@@ -31,27 +36,37 @@ def _parser():
                    help="comma-separated constants to fit (default M,n,A,B,G,alpha)")
     p.add_argument("--model", default="analytic", choices=("mpm", "analytic", "piston"),
                    help="forward model (default analytic: seconds; mpm: the full solver)")
-    p.add_argument("--resolution", type=int, default=6,
+    p.add_argument("--resolution", type=num(validation.MIN_CELLS_PER_RADIUS, None, integer=True,
+                                            hint=validation.HINTS["cells_per_radius"]),
                    help="MPM cells per nose radius (model mpm only; default 6)")
-    p.add_argument("--max-duration", type=float, default=400e-6,
-                   help="MPM: longest simulated time per test, s (default 4e-4)")
+    p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
+                   help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
+    p.add_argument("--force", action="store_true",
+                   help="MPM: fit even above the memory budget "
+                        f"({validation.MEMORY_BUDGET / 2**30:g} GiB)")
     p.add_argument("--out", default="out/calibrate", help="output directory (state, results)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit saved in --out (same data, model and constants)")
     p.add_argument("--optimizer", default="lm", choices=("lm", "adam", "lbfgs"))
-    p.add_argument("--max-iter", type=int, default=50, help="iterations in all (default 50)")
+    p.add_argument("--max-iter", type=num(0, 100_000, integer=True), default=50,
+                   help="iterations in all (default 50)")
     p.add_argument("--start", default="",
                    help="starting values, e.g. 'M=1.5e9,n=2' (default: the paper's constants)")
-    p.add_argument("--learning-rate", type=float, default=0.05, help="adam step (default 0.05)")
+    p.add_argument("--learning-rate", type=num(0, 10, lo_open=True),
+                   help="adam step (optimizer adam only; default 0.05)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     g = p.add_argument_group("metadata for a two-column (velocity, value) file")
     g.add_argument("--nose", choices=("flat", "hemisphere", "cone"))
-    g.add_argument("--half-angle", type=float, help="cone half-angle, degrees")
+    g.add_argument("--half-angle", type=num(*validation.HALF_ANGLE_RANGE, unit="deg",
+                                            hint=validation.HINTS["half_angle"]),
+                   help="cone half-angle, degrees")
     g.add_argument("--quantity", choices=("peak_force", "quasi_steady_force", "drag_coefficient"))
     g.add_argument("--uncertainty", help="absolute (SI) or a percentage such as 10%%")
     g.add_argument("--source", help="where the numbers come from (e.g. 'digitised, Fig. 9')")
-    g.add_argument("--radius", type=float, help="body radius, m (default 0.01)")
+    g.add_argument("--radius", type=num(*validation.RADIUS_RANGE, unit="m",
+                                        hint=validation.HINTS["radius"]),
+                   help="body radius, m (default 0.01)")
     return p
 
 
@@ -65,15 +80,77 @@ def _fail(lines) -> int:
     return 2
 
 
-def _parse_start(text, problems):
+def _parse_free(text, known, problems):
+    free = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not free:
+        problems.append("--free is empty; give constants such as --free A,B")
+    for name in free:
+        if name not in known:
+            problems.append(f"--free: unknown constant {name!r}; choose from {', '.join(known)}")
+    repeated = sorted({n for n in free if free.count(n) > 1})
+    if repeated:
+        problems.append(f"--free: {', '.join(repeated)} given more than once; give each once")
+    return free
+
+
+def _parse_start(text, free, problems):
     start = {}
     for item in filter(None, (s.strip() for s in text.split(","))):
         name, _, val = item.partition("=")
+        name = name.strip()
         try:
-            start[name.strip()] = float(val)
+            value = validation.number(f"--start {name}", val)
         except ValueError:
-            problems.append(f"--start item {item!r} is not NAME=NUMBER")
+            problems.append(f"--start item {item!r} is not NAME=NUMBER (a finite number)")
+            continue
+        if name in start:
+            problems.append(f"--start: {name} given twice; give it once")
+        elif name not in free:
+            problems.append(f"--start: {name!r} is not among the free constants {','.join(free)}")
+        start[name] = value
     return start
+
+
+def _option_problems(args):
+    """Options that do not apply to the chosen model / optimiser (silently ignored before)."""
+    problems = []
+    if args.model != "mpm":
+        for flag, value in (("--resolution", args.resolution),
+                            ("--max-duration", args.max_duration)):
+            if value is not None:
+                problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
+                                "drop it")
+    if args.learning_rate is not None and args.optimizer != "adam":
+        problems.append(f"--learning-rate applies to --optimizer adam only (got "
+                        f"{args.optimizer}); drop it")
+    if args.half_angle is not None and args.nose not in (None, "cone"):
+        problems.append(f"--half-angle applies to --nose cone only (got --nose {args.nose})")
+    try:
+        validation.check_output_dir(args.out, "--out")
+        if os.path.realpath(args.out) == os.path.realpath(args.data):
+            problems.append(f"--out {args.out} is the data file; give a folder")
+    except ValueError as err:
+        problems.append(str(err))
+    return problems
+
+
+def _mpm_cost(model, tests, n_free, force):
+    """Print the cost of one Jacobian evaluation of the MPM model (its largest nose group) and
+    refuse it above the memory budget unless ``force`` (``ValueError``)."""
+    from jaxpen.soil import SandParams
+
+    groups = {}
+    for m in tests:
+        groups.setdefault(m.configuration, set()).add(m.velocity)
+    worst = None
+    for (nose, half, radius), velocities in groups.items():
+        v = sorted(velocities)
+        cfg = model.config(nose, half, radius, v)
+        validation.check_run(cfg, SandParams(), v, 0.0)
+        cost = validation.estimate_cost(cfg, batch=len(v), tangents=n_free)
+        worst = cost if worst is None or cost.memory > worst.memory else worst
+    print(f"estimate (one Jacobian, largest nose group, {n_free} tangents): {worst.summary()}")
+    validation.check_memory(worst, force=force)
 
 
 def main(argv=None) -> int:
@@ -82,25 +159,22 @@ def main(argv=None) -> int:
     import jax
     jax.config.update("jax_enable_x64", True)  # calibration runs in float64 (DESIGN.md §2)
 
+    from jaxpen import soil
+    from jaxpen.soil import SandParams
+
     from . import data as data_mod
     from .fit import TRANSFORMS, StateMismatch, fit
     from .model import make_model
     from .report import summary_table, write_report
 
-    problems = []
-    free = tuple(s.strip() for s in args.free.split(",") if s.strip())
-    for name in free:
-        if name not in TRANSFORMS:
-            problems.append(f"--free: unknown constant {name!r}; choose from "
-                            f"{', '.join(TRANSFORMS)}")
-    start = _parse_start(args.start, problems)
-    for name in start:
-        if name not in free:
-            problems.append(f"--start: {name!r} is not among the free constants {','.join(free)}")
-    if args.max_iter < 0:
-        problems.append("--max-iter must be >= 0")
-    if args.resolution < 1:
-        problems.append("--resolution must be >= 1 cells per radius")
+    problems = _option_problems(args)
+    free = _parse_free(args.free, TRANSFORMS, problems)
+    start = _parse_start(args.start, free, problems)
+    if start and not problems:
+        try:
+            SandParams().replace(**start)  # a usable soil to start from (finite, monotone)
+        except ValueError as err:
+            problems.append(f"--start: {err}")
     tests = None
     try:
         tests = data_mod.load_tests(args.data, nose=args.nose, half_angle_deg=args.half_angle,
@@ -113,11 +187,16 @@ def main(argv=None) -> int:
     if problems:
         return _fail(problems)
     try:
-        model = (make_model("mpm", resolution=args.resolution, max_duration=args.max_duration)
-                 if args.model == "mpm" else make_model(args.model))
+        if args.model == "mpm":
+            model = make_model("mpm", resolution=args.resolution or 6,
+                               max_duration=args.max_duration or 400e-6)
+            _mpm_cost(model, tests.select(model.supported(tests)), len(free), args.force)
+        else:
+            model = make_model(args.model)
         result = fit(tests, model, free=free, start=start or None, optimizer=args.optimizer,
                      max_iter=args.max_iter, state_dir=args.out, resume=args.resume,
-                     progress=not args.no_progress, learning_rate=args.learning_rate)
+                     progress=not args.no_progress,
+                     learning_rate=0.05 if args.learning_rate is None else args.learning_rate)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the state after the last finished iteration is in {args.out}; "
               "continue with the same command plus --resume", file=sys.stderr)
@@ -136,6 +215,9 @@ def main(argv=None) -> int:
           f"results in {os.path.join(args.out, 'result.json')}")
     for d in result.undetermined:
         print(f"not determined by these data: {d['direction']}")
+    for problem in soil.params_problems(result.params_soil):
+        print(f"jaxpen-calibrate: warning: the fitted constants are not a usable soil: {problem}",
+              file=sys.stderr)
     return 0
 
 

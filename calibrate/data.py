@@ -19,6 +19,11 @@ Other columns (notes, ...) are ignored.  A two-column export of a digitised figu
 (``velocity, value``, with or without a header) is also accepted when the missing columns are
 given as keyword arguments to :func:`load_tests`.  Every problem in a file is collected and
 reported in one :class:`DataError`, each with its line number; nothing is fitted from a bad file.
+
+The file must be UTF-8 text with comma-separated cells (a Latin-1 byte, a UTF-16 or binary
+file, or semicolon / tab separators are named with their line), at most :data:`MAX_ROWS` data
+rows and :data:`MAX_FILE_BYTES` bytes.  Velocities, radii and cone half-angles must lie in the
+ranges the solver accepts (:mod:`jaxpen.validation`).
 """
 
 from __future__ import annotations
@@ -31,8 +36,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from jaxpen import validation
+
 __all__ = ["Measurement", "TestSet", "DataError", "load_tests", "NOSES", "QUANTITIES",
-           "DEFAULT_RADIUS"]
+           "DEFAULT_RADIUS", "MAX_ROWS", "MAX_FILE_BYTES"]
 
 NOSES = ("flat", "hemisphere", "cone")
 QUANTITIES = ("peak_force", "quasi_steady_force", "drag_coefficient")
@@ -45,6 +52,12 @@ _CHECK_RHO0 = 1760.0
 #: values span ~0.2 (slender cone) to ~10 (flat-end peak); a value in kN read as N lands
 #: near 1e-3 of that.
 _PLAUSIBLE_RATIO = (0.02, 200.0)
+#: Most data rows in one file.  A calibration has tens to hundreds of tests; the fit's
+#: statistics hold an (rows × rows) matrix (5000 rows: 0.2 GB).
+MAX_ROWS = 5000
+#: Largest file read, bytes (refused before reading: a 100 MB file took 50 s to load).
+MAX_FILE_BYTES = 16 * 2**20
+_DELIMITERS = ((";", "semicolons"), ("\t", "tabs"), ("|", "vertical bars"))
 
 
 class DataError(ValueError):
@@ -169,27 +182,70 @@ def _number(text: str) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _decode(path, raw: bytes) -> str:
+    """The text of a UTF-8 file (BOM allowed); ``DataError`` naming the line of the first byte
+    that is not UTF-8, or a UTF-16 / binary file."""
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise DataError(path, [(1, "the file is UTF-16 text; save it as UTF-8 (Excel: 'CSV "
+                                   "UTF-8 (comma delimited)')")])
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        raise DataError(path, [(raw[:nul].count(b"\n") + 1,
+                                "a NUL byte: this is not a text CSV (a spreadsheet? export it as "
+                                "'CSV UTF-8 (comma delimited)')")])
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[:err.start].count(b"\n") + 1
+        raise DataError(path, [(line, f"byte 0x{raw[err.start]:02x} is not UTF-8 (a Latin-1 / "
+                                      "Windows-1252 export?); save the file as UTF-8")]) from None
+
+
 def _read_table(path):
     """``(header, [(line_number, {column: text})])``; ``#`` comment lines and blank lines are
-    skipped but counted.  A header-less two-column file gets the header ``velocity, value``."""
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        raw = list(enumerate(fh.read().splitlines(), start=1))
+    skipped but counted.  A header-less two-column file gets the header ``velocity, value``.
+    Raises ``DataError`` for a file that is too large, not UTF-8, not comma-separated, has a
+    repeated header column or more than :data:`MAX_ROWS` rows."""
+    size = os.path.getsize(path)
+    if size > MAX_FILE_BYTES:
+        raise DataError(path, [(0, f"the file has {size / 2**20:.0f} MiB, over the limit of "
+                                   f"{MAX_FILE_BYTES / 2**20:g} MiB ({MAX_ROWS} rows); select "
+                                   "the tests to fit, or split the file")])
+    with open(path, "rb") as fh:
+        raw = list(enumerate(_decode(path, fh.read()).splitlines(), start=1))
     content = [(ln, s) for ln, s in raw if s.strip() and not s.lstrip().startswith("#")]
     if not content:
         return None, []
     first_ln, first = content[0]
+    if "," not in first:
+        for d, name in _DELIMITERS:
+            if d in first:
+                raise DataError(path, [(first_ln, f"cells are separated by {name} ({d!r}), not "
+                                                  f"commas; save the file as comma-separated "
+                                                  f"CSV (or replace {d!r} by ',')")])
     cells = next(csv.reader([first]))
     numeric_first = len(cells) == 2 and all(_number(c) is not None for c in cells)
     if numeric_first:
         header, body = ["velocity", "value"], content
     else:
         header, body = [c.strip().lower() for c in cells], content[1:]
+        named = [h for h in header if h]
+        repeated = sorted({h for h in named if named.count(h) > 1})
+        if repeated:
+            raise DataError(path, [(first_ln, f"column(s) {', '.join(map(repr, repeated))} "
+                                              "appear more than once in the header; keep one")])
+    if len(body) > MAX_ROWS:
+        raise DataError(path, [(body[MAX_ROWS][0], f"more than {MAX_ROWS} data rows; a "
+                                                   "calibration needs tens to hundreds: select "
+                                                   "the tests to fit, or split the file")])
     table = []
     for ln, s in body:
         values = next(csv.reader([s]))
         row = {h: (values[i].strip() if i < len(values) else "") for i, h in enumerate(header)}
         if len(values) > len(header):
             row["__extra__"] = ",".join(values[len(header):])
+        if len(values) == 1 and len(header) > 1:
+            row["__delimiter__"] = next((name for d, name in _DELIMITERS if d in s), "")
         table.append((ln, row))
     return header, table
 
@@ -254,6 +310,11 @@ def _validate(path, header, table, problems=None) -> TestSet:
     rows, seen = [], {}
     for ln, row in table:
         bad = []
+        if row.get("__delimiter__"):
+            bad.append(f"cells separated by {row['__delimiter__']}, the header by commas; use "
+                       "commas throughout")
+            problems.append((ln, bad[0]))
+            continue
         if "__extra__" in row:
             bad.append(f"more cells than the {len(header)} header columns "
                        f"(extra: {row['__extra__']!r}); quote values that contain commas")
@@ -277,8 +338,12 @@ def _validate(path, header, table, problems=None) -> TestSet:
 
         velocity = num("velocity")
         value = num("value")
+        v_lo, v_hi = validation.VELOCITY_RANGE
         if velocity is not None and velocity <= 0:
             bad.append(f"velocity {velocity:g} m/s must be > 0 (impact speed, m/s)")
+        elif velocity is not None and not v_lo <= velocity <= v_hi:
+            bad.append(f"velocity {velocity:g} m/s is outside [{v_lo:g}, {v_hi:g}] m/s, "
+                       f"{validation.HINTS['velocity']}; give it in m/s")
         # uncertainty: absolute, or a percentage of the value
         utext = row["uncertainty"].strip()
         unc = None
@@ -286,6 +351,9 @@ def _validate(path, header, table, problems=None) -> TestSet:
             pct = _number(utext[:-1])
             if pct is None or pct <= 0:
                 bad.append(f"uncertainty {utext!r} is not a positive percentage")
+            elif pct > 100:
+                bad.append(f"uncertainty {utext!r} is over 100 % of the value: the row would "
+                           "carry no weight; check it")
             elif value is not None:
                 unc = abs(value) * pct / 100.0
         else:
@@ -293,17 +361,25 @@ def _validate(path, header, table, problems=None) -> TestSet:
             if unc is not None and unc <= 0:
                 bad.append(f"uncertainty {unc:g} must be > 0 (same unit as value, or '5%')")
                 unc = None
+            elif unc is not None and value is not None and unc > abs(value):
+                bad.append(f"uncertainty {unc:g} is larger than the value {value:g} (over 100 "
+                           "%): the row would carry no weight; check its unit (or give '10%')")
+                unc = None
         half = num("half_angle_deg", required=(nose == "cone"))
-        if nose == "cone" and half is not None and not 0 < half < 90:
-            bad.append(f"cone half_angle_deg {half:g} must lie in (0, 90) degrees")
+        a_lo, a_hi = validation.HALF_ANGLE_RANGE
+        if nose == "cone" and half is not None and not a_lo <= half <= a_hi:
+            bad.append(f"cone half_angle_deg {half:g} must lie in [{a_lo:g}, {a_hi:g}] degrees; "
+                       + validation.HINTS["half_angle"])
         if nose in ("flat", "hemisphere") and half not in (None, 0.0):
             bad.append(f"half_angle_deg {half:g} given for a {nose} nose; leave it empty")
         radius = num("radius", required=False) if "radius" in header else None
         radius = DEFAULT_RADIUS if radius is None else radius
+        r_lo, r_hi = validation.RADIUS_RANGE
         if radius <= 0:
             bad.append(f"radius {radius:g} m must be > 0")
-        elif radius > 1.0:
-            bad.append(f"radius {radius:g} m is over 1 m: give it in metres (1 cm = 0.01)")
+        elif not r_lo <= radius <= r_hi:
+            bad.append(f"radius {radius:g} m is outside [{r_lo:g}, {r_hi:g}] m: give it in "
+                       "metres (1 cm = 0.01)")
         src = row["source"].strip()
         if not src:
             bad.append("source is empty: say where the number comes from "

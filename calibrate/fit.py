@@ -24,6 +24,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from typing import Callable, Sequence
 
 import equinox as eqx
@@ -37,7 +38,7 @@ from .data import TestSet
 from .model import Model, make_model
 
 __all__ = ["ParameterSpace", "FitResult", "fit", "residual_function", "DEFAULT_FREE",
-           "TRANSFORMS", "StateMismatch"]
+           "TRANSFORMS", "StateMismatch", "StateFileError"]
 
 #: The constants DESIGN.md §8 asks the calibration to fit.
 DEFAULT_FREE = ("M", "n", "A", "B", "G", "alpha")
@@ -68,6 +69,10 @@ OPTAX_FILE = "optax_state.npz"
 
 class StateMismatch(ValueError):
     """``resume`` found a saved state of a different fit (other data, model or constants)."""
+
+
+class StateFileError(StateMismatch):
+    """``resume`` found a state file that is empty, truncated, corrupted or not a fit state."""
 
 
 class ParameterSpace:
@@ -270,6 +275,47 @@ def _write_json_atomic(path, obj):
     os.replace(tmp, path)  # a crash mid-write leaves the previous state intact
 
 
+_RESTART = "run without --resume to start over (the new fit overwrites it)"
+
+
+def _load_state(path, fingerprint, optimizer, n_free) -> dict:
+    """The saved state of this fit, checked: ``StateFileError`` for an unreadable, truncated or
+    foreign file, ``StateMismatch`` for the state of another fit; both name the file and say
+    how to start over."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            saved = json.load(fh)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        what = "empty" if isinstance(err, json.JSONDecodeError) and not err.doc.strip() else (
+            f"not valid JSON, truncated or corrupted ({str(err).splitlines()[0]})")
+        raise StateFileError(f"{path} is {what}; {_RESTART}") from None
+    except OSError as err:
+        raise StateFileError(f"cannot read {path} ({err.strerror or err}); {_RESTART}") from None
+    keys = {"fingerprint", "u", "iteration", "history", "converged"}
+    if optimizer == "lm":
+        keys |= {"lam", "nu"}
+    if not isinstance(saved, dict) or not keys <= set(saved):
+        missing = sorted(keys - set(saved)) if isinstance(saved, dict) else []
+        raise StateFileError(f"{path} is not a jaxpen-calibrate fit state"
+                             f"{' (no ' + ', '.join(missing) + ')' if missing else ''}; {_RESTART}")
+    if saved["fingerprint"] != json.loads(json.dumps(fingerprint)):
+        raise StateMismatch(f"the state in {path} belongs to another fit (different data, model, "
+                            f"free constants or optimizer); use another --out, or {_RESTART}")
+    u, it = saved["u"], saved["iteration"]
+    ok = (isinstance(u, list) and len(u) == n_free
+          and all(isinstance(x, (int, float)) and math.isfinite(x) for x in u)
+          and isinstance(it, int) and not isinstance(it, bool) and it >= 0
+          and isinstance(saved["history"], list))
+    if ok and optimizer == "lm":
+        lam, nu = saved["lam"], saved["nu"]
+        ok = (lam is None or (isinstance(lam, (int, float)) and lam > 0)) and (
+            isinstance(nu, (int, float)) and nu > 0)
+    if not ok:
+        raise StateFileError(f"{path} has corrupted values (u, iteration, history or damping); "
+                             f"{_RESTART}")
+    return saved
+
+
 def _fingerprint(tests, model, space, optimizer, options):
     base = {f: float(getattr(space.base, f)) for f in space.base.__dataclass_fields__
             if f not in space.free}
@@ -342,12 +388,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
         if not state_path or not os.path.exists(state_path):
             raise FileNotFoundError(f"--resume: no saved state {state_path}; run without "
                                     "--resume first")
-        with open(state_path) as fh:
-            saved = json.load(fh)
-        if saved["fingerprint"] != json.loads(json.dumps(fingerprint)):
-            raise StateMismatch(f"the state in {state_path} belongs to another fit (different "
-                                "data, model, free constants or optimizer); use another --out "
-                                "or drop --resume")
+        saved = _load_state(state_path, fingerprint, optimizer, len(space.free))
 
     bar = None
     if progress:
@@ -498,8 +539,17 @@ def _run_optax(name, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerpr
         state = saved
         u = jnp.asarray(np.asarray(state["u"], dtype=float))
         leaves, treedef = jax.tree_util.tree_flatten(opt.init(u))
-        with np.load(npz_path) as z:
-            loaded = [jnp.asarray(z[f"leaf{i}"], dtype=leaf.dtype) for i, leaf in enumerate(leaves)]
+        try:
+            with np.load(npz_path) as z:
+                loaded = [jnp.asarray(z[f"leaf{i}"], dtype=leaf.dtype) for i, leaf in
+                          enumerate(leaves)]
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise StateFileError(f"{npz_path} (the optimiser's state) is missing or corrupted "
+                                 f"({str(err).splitlines()[0] if str(err) else type(err).__name__}"
+                                 f"); {_RESTART}") from None
+        if any(a.shape != leaf.shape for a, leaf in zip(loaded, leaves)):
+            raise StateFileError(f"{npz_path} (the optimiser's state) does not match this fit; "
+                                 f"{_RESTART}")
         opt_state = jax.tree_util.tree_unflatten(treedef, loaded)
 
     @jax.jit

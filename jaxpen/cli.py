@@ -5,11 +5,17 @@
 
 Each prints the peak force (smooth maximum of the Gaussian-filtered force, with the filter
 width), the quasi-steady force and the drag coefficient beside the paper's analytic estimates.
-Bad input: one line on stderr and exit code 2.  A run that went unstable is reported and exits
-with code 3 (its numbers are still written, flagged ``"unstable": true``).
 
-JAX and the solver are imported inside each command, not at the top, so that ``--help`` and
-bad-input errors answer at once.
+Every input is checked before anything runs (:mod:`jaxpen.validation`: ranges, cross-option
+consistency, an option given twice, the output paths): bad input gives one line on stderr and
+exit code 2.  Then a cost estimate (particles, steps, memory, time) is printed, and a run over
+the memory budget (``validation.MEMORY_BUDGET``, 8 GiB) is refused unless ``--force``.  A run
+that went unstable is reported with its most likely cause and exits with code 3 (its numbers
+are still written, flagged ``"unstable": true``).  ``--json`` carries a ``units`` block and the
+``--csv`` headers their units (SI; "1" is dimensionless).
+
+The solver is imported inside each command, not at the top, so that ``--help`` and bad-input
+errors answer quickly.
 """
 
 from __future__ import annotations
@@ -20,86 +26,167 @@ import math
 import sys
 import time
 
+from . import validation
+
 __all__ = ["main"]
 
 EXIT_BAD_INPUT = 2
 EXIT_UNSTABLE = 3
+#: Output interval of the presets (:mod:`jaxpen.problems`), s.
+OUTPUT_INTERVAL = 1e-6
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit code 2
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(EXIT_BAD_INPUT)
-
-
-def _positive_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _nonnegative_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
+#: SI unit of every number the commands write ("1": dimensionless).
+UNITS = {
+    "half_angle_deg": "deg", "radius": "m", "velocity": "m/s", "mass": "kg", "friction": "1",
+    "cells_per_radius": "1", "duration": "s", "filter_width": "s", "peak_force": "N",
+    "peak_force_hard": "N", "quasi_steady_force": "N", "drag_coefficient": "1",
+    "peak_to_quasi_steady": "1", "max_cfl": "1", "unstable": "bool",
+    "quasi_steady_reached": "bool", "wall_time_s": "s", "rod_force_peak": "N",
+    "quasi_steady_force_3_1": "N", "peak_force_piston_shock": "N",
+    "drag_coefficient_seed": "1", "drag_coefficient_refined": "1",
+}
 
 
 def _velocity_list(text):
+    lo, hi = validation.VELOCITY_RANGE
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated velocities in m/s such as 100,200,300, got {text!r}") from None
-    if not values or any(not v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"velocities must be positive m/s, got {text!r}")
+    if not values:
+        raise argparse.ArgumentTypeError(f"no velocities in {text!r}; give e.g. 100,200,300")
+    for v in values:
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"velocity {v:g} is outside [{lo:g}, {hi:g}] m/s")
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"velocities repeat in {text!r}; give each once")
     return values
 
 
 def _common(p):
+    num = validation.arg_number
     p.add_argument("--nose", choices=("flat", "hemisphere", "cone"), default="flat")
-    p.add_argument("--half-angle", type=_positive_float, default=30.0,
-                   help="cone half-angle, degrees (aperture 2β = 60° is 30)")
-    p.add_argument("--radius", type=_positive_float, default=0.01, help="nose radius, m")
+    hints = validation.HINTS
+    p.add_argument("--half-angle", type=num(*validation.HALF_ANGLE_RANGE, unit="deg",
+                                            hint=hints["half_angle"]),
+                   help="cone half-angle, degrees, in [5, 85] (aperture 2β = 60° is 30; "
+                        "default 30); cone only")
+    p.add_argument("--radius", type=num(*validation.RADIUS_RANGE, unit="m", hint=hints["radius"]),
+                   default=0.01,
+                   help="nose radius, m, in [0.001, 1]")
     p.add_argument("--drive", choices=("constant", "free", "rod", "soft-rod"), default="constant",
                    help="constant velocity, free flight (--mass), the paper's steel measuring "
                         "rod, or its 0.3 GPa variant")
-    p.add_argument("--mass", type=_positive_float, default=0.044, help="free-flight mass, kg")
-    p.add_argument("--friction", type=_nonnegative_float, default=0.0,
-                   help="Coulomb friction coefficient")
-    p.add_argument("--cells-per-radius", type=int, default=8)
-    p.add_argument("--duration", type=_positive_float, default=150e-6, help="s")
-    p.add_argument("--filter-width", type=_positive_float, default=None,
+    p.add_argument("--mass", type=num(0, None, lo_open=True, unit="kg"),
+                   help="free-flight mass, kg (default 0.044); --drive free only")
+    p.add_argument("--friction", type=num(0, validation.FRICTION_MAX, hint=hints["friction"]),
+                   default=0.0,
+                   help=f"Coulomb friction coefficient in [0, {validation.FRICTION_MAX:g}]")
+    p.add_argument("--cells-per-radius", type=num(validation.MIN_CELLS_PER_RADIUS, None,
+                                                  integer=True, hint=hints["cells_per_radius"]),
+                   default=8,
+                   help=f"grid cells per nose radius, >= {validation.MIN_CELLS_PER_RADIUS}")
+    p.add_argument("--duration", type=num(0, None, lo_open=True, unit="s"), default=150e-6,
+                   help="simulated time, s, a whole number of 1 µs output intervals")
+    p.add_argument("--filter-width", type=num(0, None, lo_open=True, unit="s"), default=None,
                    help="Gaussian filter width (s) of the force record; the peak depends on it")
     p.add_argument("--float32", action="store_true", help="single precision (faster)")
+    p.add_argument("--force", action="store_true",
+                   help="run even above the memory budget "
+                        f"({validation.MEMORY_BUDGET / 2**30:g} GiB)")
 
 
 def _build_parser():
-    parser = _Parser(prog="jaxpen", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = validation.OneLineParser(prog="jaxpen", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True,
+                                parser_class=validation.OneLineParser)
     s = sub.add_parser("simulate", help="one penetration run")
     _common(s)
-    s.add_argument("--velocity", type=_positive_float, default=276.0, help="impact velocity, m/s")
-    s.add_argument("--json", help="write the numbers to this JSON file")
-    s.add_argument("--plot", help="write the force history to this PNG")
+    s.add_argument("--velocity", type=validation.arg_number(
+                       *validation.VELOCITY_RANGE, unit="m/s", hint=validation.HINTS["velocity"]),
+                   default=276.0, help="impact velocity, m/s, in [1, 2000]")
+    s.add_argument("--json", help="write the numbers (SI, with a units block) to this JSON file")
+    s.add_argument("--plot", help="write the force history to this image (.png, .pdf, .svg)")
     s.add_argument("--vtk", metavar="DIR",
                    help="write particle snapshots (ParaView .vtu files and a .pvd series) here")
-    s.add_argument("--snapshots", type=int, default=6,
-                   help="number of evenly spaced particle snapshots for --vtk")
+    s.add_argument("--snapshots", type=validation.arg_number(1, None, integer=True),
+                   help="number of evenly spaced particle snapshots for --vtk (default 6)")
     w = sub.add_parser("sweep", help="a vmapped sweep over impact velocities")
     _common(w)
     w.add_argument("--velocities", type=_velocity_list, required=True,
                    help="comma-separated, m/s")
-    w.add_argument("--csv", help="write the table to this CSV file")
-    w.add_argument("--plot", help="write peak/quasi-steady force against velocity to this PNG")
+    w.add_argument("--csv", help="write the table (headers with units) to this CSV file")
+    w.add_argument("--plot", help="write peak/quasi-steady force against velocity to this image")
     return parser
+
+
+def _plot_suffixes():
+    from matplotlib.backend_bases import FigureCanvasBase
+    return tuple(sorted("." + k for k in FigureCanvasBase.get_supported_filetypes()))
+
+
+def _check_args(args):
+    """Cross-option checks and output paths, before anything is built (``ValueError``)."""
+    if args.half_angle is not None and args.nose != "cone":
+        raise ValueError(f"--half-angle applies to --nose cone only (got --nose {args.nose}); "
+                         "drop it")
+    if args.mass is not None and args.drive != "free":
+        raise ValueError(f"--mass applies to --drive free only (got --drive {args.drive}); drop it")
+    args.half_angle = 30.0 if args.half_angle is None else args.half_angle
+    args.mass = 0.044 if args.mass is None else args.mass
+    n_out = args.duration / OUTPUT_INTERVAL
+    if round(n_out) < 1 or abs(n_out - round(n_out)) > 1e-6 * n_out:
+        lo, hi = max(1, math.floor(n_out)), math.floor(n_out) + 1
+        raise ValueError(f"--duration {args.duration:g} s is not a whole number of 1 µs output "
+                         f"intervals; use {lo * OUTPUT_INTERVAL:g} or {hi * OUTPUT_INTERVAL:g}")
+    if args.filter_width is not None and args.filter_width > args.duration / 4:
+        raise ValueError(f"--filter-width {args.filter_width:g} s is over a quarter of --duration "
+                         f"{args.duration:g} s: the peak would be a mean of the whole record; use "
+                         f"<= {args.duration / 4:g} s")
+    outputs = {}
+    if args.command == "simulate":
+        if args.snapshots is not None and not args.vtk:
+            raise ValueError("--snapshots applies with --vtk only; add --vtk DIR or drop it")
+        args.snapshots = 6 if args.snapshots is None else args.snapshots
+        if args.vtk and args.snapshots > round(n_out):
+            raise ValueError(f"--snapshots {args.snapshots} is more than the {round(n_out)} output "
+                             f"samples of --duration {args.duration:g} s; use <= {round(n_out)}")
+        if args.json:
+            outputs["--json"] = validation.check_output_file(args.json, "--json", (".json",))
+        if args.vtk:
+            outputs["--vtk"] = validation.check_output_dir(args.vtk, "--vtk")
+    elif args.csv:
+        outputs["--csv"] = validation.check_output_file(args.csv, "--csv", (".csv",))
+    if args.plot:
+        outputs["--plot"] = validation.check_output_file(args.plot, "--plot", _plot_suffixes())
+    validation.check_distinct(outputs)
+
+
+def _prepare(args, velocities, snapshot_times=()):
+    """The run's config and soil, every check done and the cost printed (``ValueError``)."""
+    from .soil import SandParams
+
+    _check_args(args)
+    cfg = _config(args, max_velocity=max(velocities), snapshot_times=snapshot_times)
+    params = SandParams()
+    validation.check_run(cfg, params, velocities, args.friction)
+    cost = validation.estimate_cost(cfg, batch=len(velocities))
+    print(f"estimate: {cost.summary()}")
+    validation.check_memory(cost, force=args.force)
+    analytic = [_analytic(args, v, params) for v in velocities]  # may refuse, too
+    notes = [validation.quasi_steady_note(cfg, v) for v in velocities]
+    first = next((note for note in notes if note), None)
+    if first:
+        sys.stderr.write(f"jaxpen: note: {first}\n")
+    return cfg, params, analytic, [note is None for note in notes]
+
+
+def _json_safe(x):
+    """NaN / inf (an unstable run) as JSON null, so that the file stays valid JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def _config(args, max_velocity, snapshot_times=()):
@@ -153,13 +240,9 @@ def _run_simulate(args):
 
     from . import signals
     from .simulation import simulate
-    from .soil import SandParams
 
-    if args.vtk and args.snapshots < 1:
-        raise ValueError(f"--snapshots must be >= 1 (got {args.snapshots})")
-    times = (np.linspace(0.0, args.duration, args.snapshots + 1)[1:] if args.vtk else ())
-    cfg = _config(args, max_velocity=args.velocity, snapshot_times=times)
-    params = SandParams()
+    times = (np.linspace(0.0, args.duration, (args.snapshots or 6) + 1)[1:] if args.vtk else ())
+    cfg, params, (analytic,), (reached,) = _prepare(args, [args.velocity], times)
     started = time.perf_counter()
     result = simulate(cfg, params, args.velocity, args.friction, progress=True)
     peak, peak_hard, qs, cx = (float(x) for x in _measure(result, args.filter_width))
@@ -169,15 +252,18 @@ def _run_simulate(args):
     record = {
         "nose": args.nose, "half_angle_deg": args.half_angle if args.nose == "cone" else None,
         "radius": args.radius, "velocity": args.velocity, "drive": args.drive,
+        "mass": args.mass if args.drive == "free" else None,
         "friction": args.friction, "cells_per_radius": args.cells_per_radius,
         "duration": args.duration, "filter_width": width,
         "peak_force": peak, "peak_force_hard": peak_hard, "quasi_steady_force": qs,
         "drag_coefficient": cx, "peak_to_quasi_steady": peak / qs if qs else None,
+        "quasi_steady_reached": reached,
         "max_cfl": float(np.max(np.asarray(result.max_cfl))), "unstable": unstable,
-        "wall_time_s": elapsed, "analytic": _analytic(args, args.velocity, params),
+        "wall_time_s": elapsed, "analytic": analytic,
     }
     if result.rod_force is not None:
         record["rod_force_peak"] = float(np.max(np.asarray(result.rod_force)))
+    record["units"] = {k: UNITS[k] for k in list(record) + list(analytic) if k in UNITS}
     print(f"{args.nose} nose at {args.velocity:g} m/s ({args.drive}, friction {args.friction:g}, "
           f"{args.cells_per_radius} cells per radius, {elapsed:.1f} s)")
     print(f"  peak force          {peak / 1e3:10.2f} kN   (Gaussian filter {width * 1e6:g} µs; "
@@ -189,7 +275,7 @@ def _run_simulate(args):
         print(f"  analytic {key:28s} {value / (1e3 if unit else 1):10.3f}{unit}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(record, fh, indent=2)
+            json.dump(_json_safe(record), fh, indent=2)
     if args.plot:
         _plot_history(result, width, args.plot)
     if args.vtk:
@@ -200,8 +286,8 @@ def _run_simulate(args):
         print(f"  wrote {len(files) - 1} particle snapshots to {args.vtk} "
               f"(open {files[-1]} in ParaView)")
     if unstable:
-        sys.stderr.write("jaxpen: warning: the run went unstable (NaN or CFL > 1); its numbers "
-                         "are not trustworthy — lower the CFL factor or raise the resolution\n")
+        sys.stderr.write(f"jaxpen: warning: {validation.diagnose_instability(result, params)}; "
+                         "its numbers are not trustworthy\n")
         return EXIT_UNSTABLE
     return 0
 
@@ -235,11 +321,9 @@ def _run_sweep(args):
     import numpy as np
 
     from .simulation import simulate
-    from .soil import SandParams
 
     velocities = args.velocities
-    cfg = _config(args, max_velocity=max(velocities))
-    params = SandParams()
+    cfg, params, analytic, reached = _prepare(args, velocities)
     width = args.filter_width
 
     started = time.perf_counter()
@@ -251,8 +335,8 @@ def _run_sweep(args):
     for i, v in enumerate(velocities):
         row = {"velocity": v, "peak_force": float(peak[i]), "peak_force_hard": float(peak_hard[i]),
                "quasi_steady_force": float(qs[i]), "drag_coefficient": float(cx[i]),
-               "unstable": bool(unstable[i])}
-        row.update(_analytic(args, v, params))
+               "quasi_steady_reached": reached[i], "unstable": bool(unstable[i])}
+        row.update(analytic[i])
         rows.append(row)
     print(f"{args.nose} nose, {len(velocities)} velocities in one vmapped run ({elapsed:.1f} s)")
     print(f"  {'V (m/s)':>8} {'peak (kN)':>10} {'q-s (kN)':>10} {'Cx':>7}   analytic")
@@ -264,15 +348,17 @@ def _run_sweep(args):
               f"{row['quasi_steady_force'] / 1e3:10.2f} {row['drag_coefficient']:7.3f}   {extra}{flag}")
     if args.csv:
         import csv
-        keys = list(rows[0])
         with open(args.csv, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=keys)
-            writer.writeheader()
-            writer.writerows(rows)
+            writer = csv.writer(fh)
+            writer.writerow([f"{k} [{UNITS[k]}]" for k in rows[0]])
+            writer.writerows([list(row.values()) for row in rows])
     if args.plot:
         _plot_sweep(args, rows, params)
+    for i in np.flatnonzero(unstable):
+        member = jax.tree_util.tree_map(lambda x: x[i], results)
+        sys.stderr.write(f"jaxpen: warning: at {velocities[i]:g} m/s: "
+                         f"{validation.diagnose_instability(member, params)}\n")
     if unstable.any():
-        sys.stderr.write("jaxpen: warning: some runs went unstable (flagged in the table)\n")
         return EXIT_UNSTABLE
     return 0
 

@@ -102,68 +102,14 @@ class SimConfig(eqx.Module):
     def validate(self, velocity=None) -> None:
         """Raise ``ValueError`` (saying what to change) for an unusable configuration.
 
-        ``velocity`` (m/s, scalar or array) is checked too when it is concrete.
+        ``velocity`` (m/s, scalar or array) is checked too when it is concrete.  The checks
+        (geometry, resolution, time, velocity range and travel) live in
+        :func:`jaxpen.validation.config_problems`, shared with the commands; below
+        ``validation.MIN_CELLS_PER_RADIUS`` cells per radius a ``CoarseResolutionWarning`` is
+        issued.
         """
-        problems = []
-        R = self.nose.radius
-        if not (isinstance(self.cells_per_radius, (int, np.integer)) and self.cells_per_radius >= 1):
-            problems.append(f"cells_per_radius must be an integer >= 1 (got {self.cells_per_radius!r})")
-        if not (isinstance(self.particles_per_cell, (int, np.integer)) and self.particles_per_cell >= 1):
-            problems.append(f"particles_per_cell must be an integer >= 1 "
-                            f"(got {self.particles_per_cell!r})")
-        if problems:
-            raise ValueError("invalid SimConfig: " + "; ".join(problems))
-        h = self.h
-        if self.container_radius < R * (1 - 1e-9):
-            problems.append(f"nose radius {R:g} m is wider than container_radius "
-                            f"{self.container_radius:g} m; enlarge the container")
-        if not self.duration > 0 or not 0 < self.output_interval <= self.duration:
-            problems.append("need duration > 0 and 0 < output_interval <= duration "
-                            f"(got {self.duration:g} s, {self.output_interval:g} s)")
-        if self.headroom < 2 * h:
-            problems.append(f"headroom {self.headroom:g} m must be >= 2 cells ({2 * h:g} m)")
-        reach = self.max_velocity * self.duration + 4 * h
-        if self.soil_depth < reach:
-            problems.append(
-                f"soil_depth {self.soil_depth:g} m is too short: the body can reach "
-                f"{reach:g} m (max_velocity × duration + 4 cells); deepen the soil or shorten "
-                "the duration")
-        if not 0 < self.cfl <= 1:
-            problems.append(f"cfl must lie in (0, 1] (got {self.cfl:g})")
-        if self.viscosity_linear < 0 or self.viscosity_quadratic < 0:
-            problems.append("artificial-viscosity coefficients must be >= 0")
-        if not self.max_velocity > 0:
-            problems.append(f"max_velocity must be > 0 m/s (got {self.max_velocity:g})")
-        if self.dtype not in ("float64", "float32"):
-            problems.append(f"dtype must be 'float64' or 'float32' (got {self.dtype!r})")
-        if not (isinstance(self.pressure_bins, (int, np.integer)) and self.pressure_bins >= 0):
-            problems.append(f"pressure_bins must be an integer >= 0 (got {self.pressure_bins!r})")
-        elif self.pressure_bins > 0:
-            try:
-                self.nose.head_arc_length
-            except NotImplementedError:
-                problems.append(f"pressure_bins needs a nose with an arc length; "
-                                f"{type(self.nose).__name__} has none: set pressure_bins=0")
-        bad = [t for t in self.snapshot_times if not 0 <= t <= self.duration * (1 + 1e-9)]
-        if bad:
-            problems.append(f"snapshot_times {bad} lie outside [0, duration = {self.duration:g} s]; "
-                            "request times within the run or lengthen the duration")
-        if not problems and self.dt is not None:
-            with jax.ensure_compile_time_eval():
-                limit = cfl_time_step(self)
-            if not 0 < self.dt <= limit:
-                problems.append(f"dt = {self.dt:g} s is above the CFL limit {limit:g} s "
-                                f"(cfl {self.cfl:g}); use dt <= {limit:g} or dt=None")
-        if velocity is not None:
-            v = np.asarray(velocity, dtype=float)
-            if v.size and np.any(~(v > 0)):
-                problems.append(f"velocity must be > 0 m/s (got min {np.min(v):g}); the body "
-                                "moves into the soil along +z")
-            elif v.size and np.max(v) > self.max_velocity:
-                problems.append(f"velocity {np.max(v):g} m/s is above config.max_velocity "
-                                f"{self.max_velocity:g} m/s; raise max_velocity (smaller dt)")
-        if problems:
-            raise ValueError("invalid SimConfig: " + "; ".join(problems))
+        from . import validation
+        validation.validate_config(self, velocity)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from . import soil
+from . import soil, validation
 from .bodies import AbstractNose
 from .config import SimConfig, layout
 from .mpm import Dynamic, init_state, step
@@ -128,16 +128,16 @@ class Result(eqx.Module):
     nose: AbstractNose = eqx.field(static=True)
     snapshots: Snapshots | None = None
 
-    def check(self) -> "Result":
-        """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable."""
-        bad = np.asarray(self.unstable)
-        if bad.any():
-            first = int(np.argmax(bad.reshape(-1, bad.shape[-1]).any(axis=0)))
-            raise UnstableRunError(
-                f"run went unstable (NaN: {bool(np.asarray(self.has_nan).any())}, max CFL "
-                f"{float(np.nanmax(np.asarray(self.max_cfl))):.3g}) from sample {first} "
-                f"(t = {float(np.asarray(self.t).reshape(-1, bad.shape[-1])[0, first]):.3g} s); "
-                "lower config.cfl or raise config.max_velocity / the viscosity coefficients")
+    def check(self, params: soil.SandParams | None = None) -> "Result":
+        """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable.
+
+        The message names the most likely cause from what the run saw
+        (:func:`jaxpen.validation.diagnose_instability`): a CFL number above 1 before the first
+        NaN (the time step), or a NaN at a low CFL number (the input); ``params``, the run's
+        soil constants, lets it name a non-finite or non-monotone soil exactly.
+        """
+        if np.asarray(self.unstable).any():
+            raise UnstableRunError(validation.diagnose_instability(self, params, _CFL_LIMIT))
         return self
 
 
@@ -148,8 +148,10 @@ def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=
     Args:
         config: static configuration (a new one recompiles).
         params: soil constants (traced; default the paper's sand).
-        velocity: impact (or constant) body speed, m/s, > 0 and <= ``config.max_velocity``.
-        friction: Coulomb friction coefficient between body and soil (traced).
+        velocity: impact (or constant) body speed, m/s, in ``validation.VELOCITY_RANGE``,
+            <= ``config.max_velocity`` and crossing half a cell within ``config.duration``.
+        friction: Coulomb friction coefficient between body and soil (traced), in
+            ``[0, validation.FRICTION_MAX]``.
         progress: show a tqdm bar over the output samples (a host callback per output
             interval; the result is then computed before ``simulate`` returns).
 
@@ -159,12 +161,13 @@ def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=
         mode checkpoints one output interval at a time (memory ~ n_out states).
 
     Raises:
-        ValueError: before anything runs, for an unusable configuration or a concrete velocity
-            out of range.
+        ValueError: before anything runs, for an unusable configuration, a concrete velocity
+            or friction out of range, or soil constants too stiff for the time step
+            (:func:`jaxpen.validation.check_run`).  A traced velocity or friction out of range
+            (inside ``jit`` / ``vmap``) raises at run time through ``equinox.error_if``.
     """
     params = soil.SandParams() if params is None else params
-    concrete = not isinstance(velocity, jax.core.Tracer)
-    config.validate(velocity if concrete else None)
+    velocity, friction = validation.check_run(config, params, velocity, friction)
     dtype = jnp.dtype(config.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
     args = (config, params, jnp.asarray(velocity, dtype), jnp.asarray(friction, dtype))

@@ -23,6 +23,7 @@ model runs for every material point at every time step.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import equinox as eqx
@@ -47,6 +48,8 @@ __all__ = [
     "hugoniot_limit_density",
     "check_density",
     "check_density_if_concrete",
+    "check_params",
+    "params_problems",
     "bezier_control_points",
     "HUGONIOT_LIMIT_FRACTION",
 ]
@@ -69,7 +72,9 @@ class SandParams(eqx.Module):
 
     Every field is a JAX array, so a new value never recompiles a jitted solver, and the whole
     object is a pytree that ``jax.grad`` / ``jax.vmap`` see through.  Construction from
-    concrete numbers validates them and raises ``ValueError`` naming the offending field.
+    concrete numbers validates them (:func:`params_problems`: finite fields, signs, a loading
+    curve with ``dp/drho > 0`` everywhere) and raises ``ValueError`` naming the offending
+    field and the fix.
 
     Attributes:
         rho0: initial (bulk) density, kg/m³.
@@ -110,12 +115,7 @@ class SandParams(eqx.Module):
     def __check_init__(self):
         # Validation only when the values are concrete: inside jit/vmap the fields are tracers
         # (and equinox rebuilds modules without calling __init__ anyway).
-        leaves = jax.tree_util.tree_leaves(self)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return
-        problems = _validate(self)
-        if problems:
-            raise ValueError("invalid SandParams: " + "; ".join(problems))
+        check_params(self)
 
     def replace(self, **changes) -> "SandParams":
         """A copy with some fields changed, e.g. ``params.replace(G=0.0)``."""
@@ -124,17 +124,55 @@ class SandParams(eqx.Module):
         return SandParams(**values)
 
 
-def _validate(p: SandParams) -> list[str]:
-    """Human-readable list of the physical constraints that ``p`` violates (concrete only)."""
-    v = {k: np.asarray(getattr(p, k)) for k in p.__dataclass_fields__}
-    if any(np.ndim(x) for x in v.values()):
-        return []  # a batch of parameters (for vmap): checked member by member is the caller's job
+def params_problems(p: SandParams) -> list[str]:
+    """Every physical constraint that the concrete constants ``p`` violate, one line each with
+    the fix (empty: usable).  A batch of constants (fields with a leading axis, for ``vmap``) is
+    checked member by member.  Traced constants (inside ``jit``) are not checked.
+
+    Checked: every field finite (``yield_cap`` may be ``inf``); signs and orderings; the
+    Hugoniot below its singularity at ``rho4``; and the loading curve strictly increasing,
+    ``dp/drho > 0``, over every density a run can reach (``rho0`` to infinity, the Hugoniot's
+    tangent-line limiter included) — exactly, from the Bernstein coefficients of the Bézier
+    junction, the only piece that can fail.
+    """
+    leaves = {k: getattr(p, k) for k in p.__dataclass_fields__}
+    if any(isinstance(x, jax.core.Tracer) for x in leaves.values()):
+        return []
+    try:
+        v = {k: np.asarray(x, dtype=float) for k, x in leaves.items()}
+        shape = np.broadcast_shapes(*(x.shape for x in v.values()))
+    except (TypeError, ValueError) as err:
+        return [f"the constants must be numbers (or arrays of one batch shape): {err}"]
+    if not shape:
+        return _member_problems({k: float(x) for k, x in v.items()})
+    for idx in np.ndindex(*shape):
+        member = {k: float(np.broadcast_to(x, shape)[idx]) for k, x in v.items()}
+        out = _member_problems(member)
+        if out:
+            return [f"batch member {idx}: {msg}" for msg in out]
+    return []
+
+
+def check_params(p: SandParams) -> None:
+    """Raise ``ValueError`` (one line, naming the constant and the fix) for unusable constants;
+    see :func:`params_problems`."""
+    problems = params_problems(p)
+    if problems:
+        raise ValueError("invalid SandParams: " + "; ".join(problems))
+
+
+def _member_problems(v: dict) -> list[str]:
     out = []
 
     def need(cond, msg):
         if not bool(cond):
             out.append(msg)
 
+    for name, x in v.items():
+        if math.isnan(x) or (math.isinf(x) and not (name == "yield_cap" and x > 0)):
+            out.append(f"{name} must be a finite number (got {x:g})")
+    if out:
+        return out
     for name in ("rho0", "M", "A", "c0"):
         need(v[name] > 0, f"{name} must be > 0 (got {v[name]:g})")
     need(v["n"] > 0, f"n must be > 0 (got {v['n']:g}); the paper's sand has n = 1.8")
@@ -154,21 +192,79 @@ def _validate(p: SandParams) -> list[str]:
     need(v["gamma_p"] >= 1, f"gamma_p must be >= 1 (got {v['gamma_p']:g})")
     need(v["yield_cap"] > 0, f"yield_cap must be > 0 Pa or inf (got {v['yield_cap']:g})")
     if not out:
-        c = _bezier_rho_derivative_coefficients(v)
-        # Bernstein quadratic c0 (1-w)² + 2 c1 w (1-w) + c2 w² is > 0 on [0, 1] iff c0, c2 > 0
-        # and c1 > -sqrt(c0 c2).
-        mono = c[0] > 0 and c[2] > 0 and c[1] > -np.sqrt(c[0] * c[2])
-        need(mono, "bezier_a / bezier_b make the Bézier junction's rho(w) non-monotone "
-                   f"(rho2 = {v['rho1'] * (1 + v['bezier_a']):.1f}, "
-                   f"rho3 = {v['rho4'] * (1 - v['bezier_b']):.1f} kg/m^3); use smaller values")
+        rho1, rho2, rho3, rho4 = (v["rho1"], (1 + v["bezier_a"]) * v["rho1"],
+                                  (1 - v["bezier_b"]) * v["rho4"], v["rho4"])
+        need(_bernstein_quadratic_positive(rho2 - rho1, rho3 - rho2, rho4 - rho3),
+             "bezier_a / bezier_b make the Bézier junction's rho(w) non-monotone "
+             f"(rho2 = {rho2:.1f}, rho3 = {rho3:.1f} kg/m^3); use smaller values")
+    if not out:
+        out.extend(_loading_monotone_problems(v))
     return out
 
 
-def _bezier_rho_derivative_coefficients(v):
-    rho1, rho4 = v["rho1"], v["rho4"]
-    rho2 = (1 + v["bezier_a"]) * rho1
-    rho3 = (1 - v["bezier_b"]) * rho4
-    return rho2 - rho1, rho3 - rho2, rho4 - rho3
+def _control_points_float(v: dict):
+    """:func:`bezier_control_points` in float64 NumPy (whatever JAX's precision), for checks."""
+    with np.errstate(all="ignore"):
+        rho0, rho1, rho4, M, n, A, B = (np.float64(v[k]) for k in
+                                        ("rho0", "rho1", "rho4", "M", "n", "A", "B"))
+        eps1, eps4 = 1.0 - rho0 / rho1, 1.0 - rho0 / rho4
+        p1 = M * eps1**n
+        slope1 = M * n * eps1 ** (n - 1.0) * rho0 / rho1**2
+        e = min(eps4, HUGONIOT_LIMIT_FRACTION / B)  # the tangent-line limiter past eps_lim
+        d, k = 1.0 - B * e, rho0 * A**2
+        dp4 = k * (1.0 + B * e) / d**3
+        p4 = k * e / d**2 + dp4 * (eps4 - e)
+        slope4 = dp4 * rho0 / rho4**2
+        rho2, rho3 = (1.0 + v["bezier_a"]) * rho1, (1.0 - v["bezier_b"]) * rho4
+        p2, p3 = p1 + slope1 * (rho2 - rho1), p4 - slope4 * (rho4 - rho3)
+    return ((float(rho1), float(rho2), float(rho3), float(rho4)),
+            (float(p1), float(p2), float(p3), float(p4)))
+
+
+def _bernstein_quadratic_positive(d0, d1, d2) -> bool:
+    """Whether ``d0 (1-w)² + 2 d1 w (1-w) + d2 w²`` is > 0 on all of [0, 1] (exact): iff
+    ``d0, d2 > 0`` and ``d1 > -sqrt(d0 d2)``."""
+    return d0 > 0 and d2 > 0 and d1 > -math.sqrt(d0 * d2)
+
+
+def _loading_monotone_problems(v: dict) -> list[str]:
+    """``dp/drho > 0`` on the whole loading curve, exactly.
+
+    The power law (``M, n > 0``) and the Hugoniot below its singularity (``A, B > 0``, with its
+    tangent-line continuation) are increasing by construction; on the Bézier junction
+    ``dp/drho = p'(w) / rho'(w)`` with ``rho'(w) > 0`` checked before, so the sign is that of the
+    Bernstein quadratic ``p'(w) / 3`` with coefficients ``p2 - p1, p3 - p2, p4 - p3``.  Where it
+    dips below zero the densities are those of its roots; the fix names the largest ``M`` that
+    keeps it positive (``p1, p2, p2 - p1`` scale with ``M``; the Hugoniot side does not).
+    """
+    (rho1, rho2, rho3, rho4), (p1, p2, p3, p4) = _control_points_float(v)
+    if not all(math.isfinite(x) for x in (p1, p2, p3, p4)):
+        return [f"the loading curve overflows at the Bézier junction (p1 = {p1:g}, p4 = {p4:g} "
+                "Pa); M, A or rho0 is far too large"]
+    d0, d1, d2 = p2 - p1, p3 - p2, p4 - p3
+    if _bernstein_quadratic_positive(d0, d1, d2):
+        return []
+    # p'(w)/3 = a w² + b w + c < 0 between its two roots in (0, 1) (scaled: no overflow)
+    scale = max(abs(d0), abs(d1), abs(d2))
+    c, e1, e2 = d0 / scale, d1 / scale, d2 / scale
+    a, b = c - 2 * e1 + e2, 2 * (e1 - c)
+    disc = math.sqrt(max(b * b - 4 * a * c, 0.0))
+    w_lo, w_hi = sorted(((-b - disc) / (2 * a), (-b + disc) / (2 * a))) if a else (0.0, 1.0)
+    rc = (rho1, rho2, rho3, rho4)
+    r_lo, r_hi = (float(_bernstein(np.asarray(rc), min(max(w, 0.0), 1.0))) for w in (w_lo, w_hi))
+    # largest M with d1 + sqrt(d0 d2) > 0:  -a2 x² + s x + p3 > 0, x = sqrt(M)
+    a2, s = p2 / v["M"], math.sqrt(d0 / v["M"] * d2)
+    disc_m = s * s + 4 * a2 * p3
+    if disc_m > 0:
+        m_max = ((s + math.sqrt(disc_m)) / (2 * a2)) ** 2
+        fix = f"use M < {m_max:.6g} Pa (or change n, A, B, rho1, rho4)"
+    else:
+        fix = (f"the Hugoniot's tangent at rho4 falls to p3 = {p3:.3g} Pa at rho3: lower "
+               "bezier_b, or change A, B or rho4")
+    return [f"the loading curve is not monotone: dp/drho < 0 on {r_lo:.0f}–{r_hi:.0f} kg/m^3 "
+            f"(Bézier junction between rho1 = {rho1:g} and rho4 = {rho4:g} kg/m^3): the power law "
+            f"(M = {v['M']:.4g} Pa, n = {v['n']:g}) reaches p1 = {p1:.4g} Pa at rho1, too high for "
+            f"the Hugoniot (A = {v['A']:g} m/s, B = {v['B']:g}, p4 = {p4:.4g} Pa at rho4); {fix}"]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -46,10 +46,10 @@ def test_sweep_writes_csv(tmp_path):
     code = main(["sweep", "--nose", "flat", "--velocities", "150,250", *FAST, "--csv", str(out),
                  "--plot", str(tmp_path / "sweep.png")])
     assert code == 0
-    rows = list(csv.DictReader(out.open()))
-    assert [float(r["velocity"]) for r in rows] == [150.0, 250.0]
-    assert float(rows[1]["peak_force"]) > float(rows[0]["peak_force"])
-    assert float(rows[0]["quasi_steady_force_3_1"]) > 0
+    rows = list(csv.DictReader(out.open()))  # headers carry their SI units
+    assert [float(r["velocity [m/s]"]) for r in rows] == [150.0, 250.0]
+    assert float(rows[1]["peak_force [N]"]) > float(rows[0]["peak_force [N]"])
+    assert float(rows[0]["quasi_steady_force_3_1 [N]"]) > 0
 
 
 @pytest.mark.parametrize("argv", [
