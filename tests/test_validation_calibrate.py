@@ -178,3 +178,11 @@ def test_corrupted_values_and_missing_optimiser_state(tmp_path):
     # starting over (no --resume) replaces the broken state
     res = calibrate.fit(linear_tests(), Linear(), state_dir=str(tmp_path / "lm"), **kw)
     assert np.isfinite(res.loss)
+
+
+def test_mpm_fit_over_the_memory_budget_is_refused(tmp_path, capsys):
+    code, err = run([write(tmp_path, GOOD), "--model", "mpm", "--resolution", "60",
+                     "--out", str(tmp_path / "o"), "--no-progress"], capsys)
+    assert code == 2 and len(err) == 1 and "over the 8 GiB memory budget" in err[0], err
+    assert "× 2 runs" in err[0]  # the two velocities of the flat-nose group, vmapped
+    assert not (tmp_path / "o" / "fit_state.json").exists()
