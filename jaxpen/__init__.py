@@ -14,6 +14,7 @@ The public API; everything else lives in private or topical modules:
 from . import analytic, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import SimConfig
+from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
 from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
@@ -22,7 +23,8 @@ from .soil import SandParams
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
-    "SimConfig", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
+    "SimConfig", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
+    "NodeBandContact", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
     "SandParams", "soil", "analytic", "problems", "signals",
 ]

@@ -18,6 +18,7 @@ import numpy as np
 from . import soil
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
+from .contact import AbstractContact, ParticlePenalty
 
 __all__ = ["SimConfig"]
 
@@ -56,10 +57,15 @@ class SimConfig(eqx.Module):
             piston at 276 m/s then plateaus 4.5% (h = 1 mm) and 3.9% (h = 0.5 mm) below the
             exact 575.9 MPa; with (0.3, 1.5) 5.5%, with (0.1, 1.0) 7% (overshoots latched in
             ``rho_max`` and released along the steep unloading line).
-        contact_band: contact band in cells: a node takes part in contact where its SDF is at
-            most ``contact_band · h · max(n_z, 0)`` — ahead of surfaces that advance into the
-            soil, not beside the cylinder.  Without it (0) the face overruns the soil and the
-            1D piston stress is 20% low; with 1 cell it is within 5%.
+        contact: the body–soil contact treatment, an :class:`~jaxpen.AbstractContact`
+            (default :class:`~jaxpen.ParticlePenalty`: penalty forces on the particles that
+            overlap the body; :class:`~jaxpen.NodeBandContact` is the earlier node contact).
+        volumetric: ``"cell"`` (default): the volumetric strain rate that updates the density
+            is the volume-weighted mean over the particles of each grid cell (mean dilatation,
+            against volumetric locking of the nearly incompressible plastic flow: the
+            unloading bulk modulus is ~100 × G); ``"particle"``: each particle's own.
+        mass_floor: a node lighter than ``mass_floor · h³`` (kg/rad with h in m) is empty and
+            takes no velocity; the default 1e-9 is ~1e-12 of a full node's mass.
         apic: APIC transfers if True, else a PIC/FLIP blend with weight ``flip``.
         flip: FLIP fraction when ``apic`` is False.
         dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
@@ -86,7 +92,9 @@ class SimConfig(eqx.Module):
     cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
     viscosity_linear: float = eqx.field(static=True, default=0.5, converter=_static_float)
     viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
-    contact_band: float = eqx.field(static=True, default=1.0, converter=_static_float)
+    contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
+    volumetric: str = eqx.field(static=True, default="cell")
+    mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
     apic: bool = eqx.field(static=True, default=True)
     flip: float = eqx.field(static=True, default=0.95, converter=_static_float)
     dtype: str = eqx.field(static=True, default="float64")

@@ -14,7 +14,7 @@ of Results (a Result whose array fields carry a leading batch axis), e.g.
 
 Functions:
 
-* :func:`filtered` — Gaussian-filtered force, N.
+* :func:`filtered` — Gaussian-filtered force, zero-padded before impact, N.
 * :func:`peak_force` — smooth (or hard) maximum of the filtered force, N.
 * :func:`quasi_steady_force` — mean filtered force over a depth window with smooth edges, N.
 * :func:`drag_coefficient` — ``Cx(t) = F / (½ ρ0 V² π r²)`` with the immersed radius ``r(t)``.
@@ -53,18 +53,21 @@ DEFAULT_PEAK_TEMPERATURE = 0.01
 
 
 def filtered(result, width: ArrayLike = DEFAULT_FILTER_WIDTH) -> Float[Array, " n_out"]:
-    """The force filtered by a normalised Gaussian kernel, N.
+    """The force filtered by a normalised Gaussian kernel, N, zero before impact.
 
-    ``F_f(t_i) = sum_j w_ij F_j / sum_j w_ij`` with ``w_ij = exp(-(t_i - t_j)² / (2 width²))``.
-    Normalising each row by its own weight sum is the honest treatment of the ends of the
-    record: near ``t[0]`` and ``t[-1]`` the average is one-sided over the samples that exist,
-    instead of being pulled towards zero by padding.  Works for non-uniform sampling too.
+    ``F_f(t_i) = sum_j w_ij F_j / (sum_j w_ij + sum_k w_ik)`` with ``w_ij = exp(-(t_i - t_j)² /
+    (2 width²))``.  The second sum runs over virtual samples before the record, at ``t_0 - k Δt``
+    (``k = 1 .. n_out``, ``Δt = t_1 - t_0``), whose force is zero: the body has not touched the
+    soil before ``t = 0``, so the record is zero-padded there, and no single early sample can
+    become the peak by a one-sided average.  At the end of the record nothing is known of the
+    future: the average there is one-sided over the samples that exist.
 
     The measured peak depends on the bar's bandwidth: ``width`` is part of the measurement
     model and must be reported with any peak read from the filtered signal.
 
     Args:
-        result: a ``Result`` (uses ``t`` (s) and ``force`` (N), shape ``(n_out,)``).
+        result: a ``Result`` (uses ``t`` (s) and ``force`` (N), shape ``(n_out,)``, sampled
+            uniformly from the start of the penetration).
         width: standard deviation of the Gaussian kernel, s (default
             :data:`DEFAULT_FILTER_WIDTH` = 2 µs).  May be traced (differentiable).
 
@@ -76,13 +79,23 @@ def filtered(result, width: ArrayLike = DEFAULT_FILTER_WIDTH) -> Float[Array, " 
     f = jnp.asarray(result.force)
     d = (t[:, None] - t[None, :]) / width
     w = jnp.exp(-0.5 * d * d)
-    return (w @ f) / jnp.sum(w, axis=1)
+    n = t.shape[-1]
+    spacing = t[1] - t[0] if n > 1 else t[0]
+    before = t[0] - spacing * jnp.arange(1, n + 1, dtype=t.dtype)
+    d0 = (t[:, None] - before[None, :]) / width
+    padding = jnp.sum(jnp.exp(-0.5 * d0 * d0), axis=1)
+    return (w @ f) / (jnp.sum(w, axis=1) + padding)
 
 
 def peak_force(result, width: ArrayLike = DEFAULT_FILTER_WIDTH,
                temperature: ArrayLike = DEFAULT_PEAK_TEMPERATURE,
                hard: bool = False) -> Float[Array, ""]:
     """Peak of the filtered force, N: a smooth, differentiable maximum (or the plain one).
+
+    The peak is defined on the force filtered by :func:`filtered` (Gaussian of standard
+    deviation ``width``, the force taken as zero before impact), so it is the peak a measuring
+    bar of that bandwidth would record; no single output sample (an engagement impulse at first
+    contact, say) can become the peak by itself.
 
     Smooth maximum: the logsumexp-weighted mean ``sum_i softmax(F_f / T)_i F_f,i`` (the
     gradient of ``T logsumexp(F_f / T)`` dotted with ``F_f``), with ``T = temperature *

@@ -257,7 +257,7 @@ def _simulate(config: SimConfig, params, velocity, friction, progress=False) -> 
     unstable = nan | (jax.lax.cummax(cfl) > _CFL_LIMIT)
     contact_pressure = None
     if n_bins:
-        from .mpm.contact import pressure_bins
+        from .contact import pressure_bins
         centres, _, area = pressure_bins(config.nose, n_bins)
         contact_pressure = ContactPressure(
             distance=jnp.asarray(centres, force.dtype), area=jnp.asarray(area, force.dtype),

@@ -242,6 +242,20 @@ def config_problems(config, velocity=None) -> list[str]:
         problems.append(f"flip must lie in [0, 1] (got {config.flip:g})")
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
+    from .contact import AbstractContact, ParticlePenalty
+    if not isinstance(config.contact, AbstractContact):
+        problems.append(f"contact must be a jaxpen contact (ParticlePenalty(), NodeBandContact(), "
+                        f"ParticleDetectedNodeContact()), got {config.contact!r}")
+    elif isinstance(config.contact, ParticlePenalty):
+        c = config.contact
+        if not (0 < c.stiffness <= 1.0 and c.damping >= 0 and 0 <= c.half_size <= 1.0):
+            problems.append(f"ParticlePenalty needs 0 < stiffness <= 1 (omega dt; stable below 2 "
+                            f"with the soil's own stiffness), damping >= 0 and 0 <= half_size <= 1 "
+                            f"(got {c!r})")
+    if config.volumetric not in ("cell", "particle"):
+        problems.append(f"volumetric must be 'cell' or 'particle' (got {config.volumetric!r})")
+    if not (np.isfinite(config.mass_floor) and config.mass_floor >= 0):
+        problems.append(f"mass_floor must be a finite number >= 0 (got {config.mass_floor!r})")
     if config.dtype not in ("float64", "float32"):
         problems.append(f"dtype must be 'float64' or 'float32' (got {config.dtype!r})")
     elif config.dtype == "float64" and not jax.config.jax_enable_x64:

@@ -208,8 +208,17 @@ def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     h = 1e-4
     e = jnp.array([h, 0.0])
     fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
-    # peaks: tight; quasi-steady means at this 2-cells-per-radius toy resolution are less
-    # smooth in A (measured 2.5 % at 300 m/s), checked loosely
+    # peaks: tight against the central difference.  The quasi-steady mean of a particle method
+    # is rough in the constants: particles enter and leave contact and cells, and a difference
+    # step that straddles such an event jumps (at this 2-cells-per-radius toy resolution the
+    # central difference at 300 m/s lies between 79k and 99k for steps from 1e-3 to 1e-4, and
+    # within 0.2 % of the derivative below 3e-5).  The events are isolated, so the median of
+    # the central differences over eight steps from 1e-5 to 1e-3 is checked.
     peak = np.array([m.quantity == "peak_force" for m in rows])
     np.testing.assert_allclose(np.asarray(J)[peak, 0], fd[peak], rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(J)[~peak, 0], fd[~peak], rtol=0.1)
+    diffs = []
+    for s in np.geomspace(1e-5, 1e-3, 8):
+        e = jnp.array([s, 0.0])
+        diffs.append((np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * s))
+    median = np.median(np.stack(diffs), axis=0)
+    np.testing.assert_allclose(np.asarray(J)[~peak, 0], median[~peak], rtol=0.05)

@@ -9,7 +9,7 @@ import pytest
 
 import jaxpen
 from jaxpen import problems
-from jaxpen.mpm.contact import bin_pressure, pressure_bins
+from jaxpen.contact import bin_pressure, pressure_bins
 
 PARAMS = jaxpen.SandParams()
 TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,
@@ -75,14 +75,19 @@ def test_flat_piston_pressure_is_face_stress():
 
 
 def test_cone_profile_on_immersed_part_only():
-    cfg = problems.constant_rate("cone", cells_per_radius=4, duration=40e-6, pressure_bins=12)
+    # 60 µs: at 4 cells per radius the first ~40 µs are carried by the soil plug at the tip (the
+    # cone is then narrower than two cells); the flank takes load after that.
+    cfg = problems.constant_rate("cone", cells_per_radius=4, duration=60e-6, pressure_bins=12)
     res = jaxpen.simulate(cfg, velocity=225.0, friction=0.3).check()
     cp = res.contact_pressure
     p, dist = np.asarray(cp.pressure), np.asarray(cp.distance)
     assert np.all(np.isfinite(p)) and np.all(p >= 0)
     immersed = float(res.depth[-1]) / np.cos(np.radians(30.0))  # wetted arc length, m
-    assert np.all(p[-1][dist < 0.8 * immersed] > 0), p[-1]
-    assert np.all(p[-1][dist > 2 * immersed] == 0), p[-1]
+    # The particle contact touches through individual particles, which at 4 cells per radius
+    # leave a bin for a microsecond now and then: read the profile over the last 5 µs.
+    recent = p[-5:].mean(axis=0)
+    assert np.all(recent[dist < 0.8 * immersed] > 0), recent
+    assert np.all(p[-5:][:, dist > 2 * immersed] == 0), p[-1]
     assert np.all(p[:, dist > cfg.nose.head_arc_length] == 0)  # nothing on the cylinder
 
 

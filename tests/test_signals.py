@@ -53,10 +53,30 @@ def pulse_record(amp, v=300.0, nose=FakeFlat(0.01), t_peak=20e-6, plateau=0.3):
     return FakeResult(t=T, force=force, depth=v * T, velocity=v, rho0=jnp.asarray(1760.0), nose=nose)
 
 
-def test_filter_keeps_constants_up_to_the_edges():
+def test_filter_keeps_constants_zero_pads_the_start_and_is_one_sided_at_the_end():
     r = FakeResult(t=T, force=5.0 * jnp.ones_like(T), depth=T, velocity=jnp.ones_like(T),
                    rho0=jnp.asarray(1760.0), nose=FakeFlat(0.01))
-    assert_close(signals.filtered(r), 5.0, rtol=1e-13)
+    ff = np.asarray(signals.filtered(r))
+    w = signals.DEFAULT_FILTER_WIDTH
+    t = np.asarray(T)
+    # away from the start, and up to the end of the record (one-sided there): the constant
+    assert_close(ff[t > t[0] + 8 * w], 5.0, rtol=1e-13)
+    # at the start the force was zero before impact: a step filtered by the Gaussian, whose
+    # continuous form is 5 Φ((t - t0 + Δ/2) / w) (each sample the mean of its interval)
+    from math import erf, sqrt
+    dt = t[1] - t[0]
+    expect = [5 * 0.5 * (1 + erf((tt - t[0] + 0.5 * dt) / (w * sqrt(2)))) for tt in t[:8]]
+    assert_close(ff[:8], expect, rtol=2e-3)
+
+
+def test_a_single_first_sample_cannot_become_the_peak():
+    # an engagement spike in the first sample, 3 x the plateau that follows
+    force = jnp.ones_like(T).at[0].set(3.0)
+    r = FakeResult(t=T, force=force, depth=T, velocity=jnp.ones_like(T),
+                   rho0=jnp.asarray(1760.0), nose=FakeFlat(0.01))
+    ff = np.asarray(signals.filtered(r))
+    assert ff.max() < 1.05
+    assert int(np.argmax(ff)) > 16  # the peak is on the plateau, not at the record's start
 
 
 def test_filter_matches_analytic_gaussian_convolution():

@@ -1,9 +1,11 @@
 """The one pure step function of the axisymmetric MPM (USL, APIC or PIC/FLIP).
 
-Per step: particle-to-grid (mass, momentum, internal force: one scatter), grid update with
-slip walls and the axis condition, rigid-body contact, grid-to-particle (velocity, velocity
-gradient, hoop rate), then the soil update at the particles (density, history, pressure,
-deviator, artificial viscosity) and the drive.
+Per step: the particle phase of the contact (forces on the particles that touch the body),
+particle-to-grid (mass, momentum, internal and contact force: one scatter), grid update with
+slip walls and the axis condition, the grid phase of the contact, grid-to-particle (velocity,
+velocity gradient, hoop rate), then the soil update at the particles (density, history,
+pressure, deviator, artificial viscosity) and the drive.  The contact treatment is the
+swappable ``config.contact`` (:mod:`jaxpen.contact`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 
 from .. import soil
 from ..config import SimConfig, layout
-from .contact import bin_pressure, rigid_contact
+from ..contact import Body, bin_pressure
 from .shapes import stencil
 from .transfers import g2p, p2g
 from .state import Dynamic, State
@@ -47,6 +49,19 @@ def _safe_sqrt(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
+def _cell_mean(value, volume, x, lay):
+    """Volume-weighted mean of a per-particle ``value`` over the particles of each grid cell,
+    read back at the particles (mean dilatation: one volumetric strain rate per cell)."""
+    n_cells_z = lay.n_z
+    i = jnp.clip(jnp.floor(x[:, 0] / lay.h).astype(jnp.int32), 0, lay.n_r - 1)
+    j = jnp.clip(jnp.floor((x[:, 1] - lay.z_lo) / lay.h).astype(jnp.int32), 0, n_cells_z - 1)
+    cell = i * n_cells_z + j
+    n = lay.n_r * n_cells_z
+    num = jax.ops.segment_sum(volume * value, cell, num_segments=n)
+    den = jax.ops.segment_sum(volume, cell, num_segments=n)
+    return num[cell] / den[cell]
+
+
 def _grid_constants(config: SimConfig, dtype):
     lay = layout(config)
     i = np.arange(lay.rows)[:, None]
@@ -68,6 +83,15 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     node_r, node_z, fix_r, fix_z = _grid_constants(config, dtype)
     n_nodes = lay.rows * lay.cols
 
+    # --- contact, particle phase ------------------------------------------------------------
+    drive = config.drive
+    body = Body(config.nose, drive.position(state.drive), drive.velocity(state.drive))
+    contact = config.contact
+    spacing = h / config.particles_per_cell
+    loads = contact.particle_force(body, P.x, P.v, P.mass, P.rho, params.rho0, dynamic.friction,
+                                   dt, spacing)
+    touching = contact.particle_touching(body, P.x, P.rho, params.rho0, dt, spacing)
+
     # --- particle to grid ------------------------------------------------------------------
     st = stencil(P.x, lay)
     base = st["base"]
@@ -81,6 +105,9 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     p = P.p[:, None, None]
     f_r = -vol * ((srr - p) * dNr + srz * dNz + (stt - p) * w / r_p)
     f_z = -vol * (srz * dNr + (szz - p) * dNz)
+    if loads is not None:
+        f_r = f_r + loads.force[:, 0, None, None] * w
+        f_z = f_z + loads.force[:, 1, None, None] * w
     m = P.mass[:, None, None] * w
     vr_p, vz_p = P.v[:, 0, None, None], P.v[:, 1, None, None]
     if config.apic:
@@ -88,37 +115,53 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
         vr_p = vr_p + C[:, 0, 0, None, None] * dxr + C[:, 0, 1, None, None] * dxz
         vz_p = vz_p + C[:, 1, 0, None, None] * dxr + C[:, 1, 1, None, None] * dxz
-    upd = jnp.stack([m, m * vr_p, m * vz_p, f_r, f_z], axis=-1)
-    grid = p2g(lay, base, upd, jnp.asarray([1.0, -1.0, 1.0, -1.0, 1.0], dtype)).reshape(n_nodes, 5)
+    channels = [m, m * vr_p, m * vz_p, f_r, f_z]
+    r_sign = [1.0, -1.0, 1.0, -1.0, 1.0]
+    if touching is not None:
+        channels.append(m * touching[:, None, None])
+        r_sign.append(1.0)
+    upd = jnp.stack(channels, axis=-1)
+    grid = p2g(lay, base, upd, jnp.asarray(r_sign, dtype)).reshape(n_nodes, len(channels))
     g_m = grid[:, 0]
 
     # --- grid update -----------------------------------------------------------------------
-    # Empty nodes (a node mass ~ rho h^2 r ~ 1e3 h^3 kg/rad; this floor is 1e-12 of it).
-    active = g_m > 1e-9 * h**3
+    # Empty nodes (a node mass ~ rho h^2 r ~ 1e3 h^3 kg/rad; the default floor is 1e-12 of it).
+    active = g_m > config.mass_floor * h**3
     inv_m = jnp.where(active, 1.0 / jnp.where(active, g_m, 1.0), 0.0)
     v_r = (grid[:, 1] + dt * grid[:, 3]) * inv_m
     v_z = (grid[:, 2] + dt * grid[:, 4]) * inv_m
     v_r = jnp.where(fix_r, 0.0, v_r)
     v_z = jnp.where(fix_z, 0.0, v_z)
 
-    # --- contact ---------------------------------------------------------------------------
-    drive = config.drive
-    z_tip = drive.position(state.drive)
-    V = drive.velocity(state.drive)
+    # --- contact, grid phase ---------------------------------------------------------------
     n_bins = config.pressure_bins
-    contact = rigid_contact(v_r, v_z, active, node_r, node_z, config.nose, z_tip, V,
-                            dynamic.friction, config.contact_band * h, return_impulse=n_bins > 0)
-    vc_r, vc_z = contact[:2]
+    node_touching = None if touching is None else grid[:, 5] * inv_m
+    on_grid = contact.grid_velocity(body, v_r, v_z, active, node_r, node_z, node_touching,
+                                    dynamic.friction, h)
+    # Momentum the body gave the soil per unit time, axial, full circle: the resistance.
+    force = jnp.zeros((), dtype)
+    normal_forces, surface_r, surface_zeta = [], [], []
+    if loads is not None:
+        force = force + _TWO_PI * jnp.sum(loads.force[:, 1])
+        normal_forces.append(_TWO_PI * loads.normal)
+        surface_r.append(loads.surface_r)
+        surface_zeta.append(loads.surface_zeta)
+    if on_grid is not None:
+        vc_r = jnp.where(fix_r, 0.0, on_grid.v_r)
+        vc_z = jnp.where(fix_z, 0.0, on_grid.v_z)
+        force = force + _TWO_PI * jnp.sum(g_m * (vc_z - v_z)) / dt
+        normal_forces.append(_TWO_PI * g_m * on_grid.dv_n / dt)
+        surface_r.append(on_grid.surface_r)
+        surface_zeta.append(on_grid.surface_zeta)
+    else:
+        vc_r, vc_z = v_r, v_z
     if n_bins > 0:
-        # Normal force of the body on each node (full circle), binned by arc length.
-        dv_n, r_c, zeta_c = contact[2:]
-        pressure = bin_pressure(config.nose, n_bins, _TWO_PI * g_m * dv_n / dt, r_c, zeta_c, h)
+        # Normal force of the body on each node or particle (full circle), binned by arc length.
+        cat = jnp.concatenate
+        pressure = bin_pressure(config.nose, n_bins, cat(normal_forces), cat(surface_r),
+                                cat(surface_zeta), h)
     else:
         pressure = None
-    vc_r = jnp.where(fix_r, 0.0, vc_r)
-    vc_z = jnp.where(fix_z, 0.0, vc_z)
-    # Momentum the body gave the soil, axial, full circle -> resistance on the body.
-    force = _TWO_PI * jnp.sum(g_m * (vc_z - v_z)) / dt
 
     # --- grid to particle ------------------------------------------------------------------
     fields = [vc_r, vc_z]
@@ -155,6 +198,8 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
 
     # --- soil update -----------------------------------------------------------------------
     tr_d = L[:, 0, 0] + L[:, 1, 1] + hoop
+    if config.volumetric == "cell":
+        tr_d = _cell_mean(tr_d, P.mass / P.rho, P.x, lay)
     rho = P.rho * jnp.exp(-dt * tr_d)
     # Materialise the inputs of the soil model: without the barrier XLA fuses (and recomputes)
     # the whole gather/reduction chain into each of the Bézier Newton iterations.

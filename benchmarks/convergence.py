@@ -1,0 +1,273 @@
+"""Convergence study and error budget of the resolved forces (not a test).
+
+Series (float64, constant velocity, ``jaxpen.signals`` defaults, R = 10 mm):
+
+* ``flat_qs``  flat nose, 276 m/s: quasi-steady force (kN);
+* ``flat_peak`` the same run: peak of the 2 µs-filtered (zero-padded) force (kN);
+* ``hemi_qs``  hemisphere, 300 m/s: quasi-steady force (kN);
+* ``cone_cx``  cone 2β = 60°, 225 m/s, friction 0.3: quasi-steady drag coefficient;
+* ``piston``   flat piston as wide as the container (uniaxial strain), 276 m/s, 30 µs: mean
+  face stress over t > 10 µs relative to ``analytic.piston_shock`` (error, %).
+
+For each series and resolution (cells per radius): the value, its error against the Richardson
+value of the series (from the three finest resolutions, observed order solved exactly for the
+non-uniform ratios), the observed order, and the cost (compile and run wall/CPU seconds).  The
+flat run also reports the largest 1 µs output sample over the exact uniaxial force σ·S and the
+early history (first 10 µs).
+
+``--budget`` switches one candidate error source at a time at the budget resolutions and
+prints the change of each force.
+
+    .venv/bin/python benchmarks/convergence.py                           # default contact
+    .venv/bin/python benchmarks/convergence.py --contact band            # the node-band contact
+    .venv/bin/python benchmarks/convergence.py --budget --resolutions 6,12
+    .venv/bin/python benchmarks/convergence.py --json out.json           # machine-readable
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import jaxpen  # noqa: E402
+from jaxpen import analytic, problems, signals  # noqa: E402
+from jaxpen.convergence import observed_order, richardson  # noqa: E402
+from jaxpen.simulation import _simulate  # noqa: E402
+
+PARAMS = jaxpen.SandParams()
+R = 0.01
+CONTACTS = {
+    "penalty": jaxpen.ParticlePenalty(),
+    "band": jaxpen.NodeBandContact(),
+    "detected": jaxpen.ParticleDetectedNodeContact(),
+}
+
+# Candidate error sources, each one switch away from the configuration under study.
+BUDGET = {
+    "contact: node band (1 cell)": dict(contact=jaxpen.NodeBandContact()),
+    "contact: particle-detected nodes": dict(contact=jaxpen.ParticleDetectedNodeContact()),
+    "contact: penalty, half-size 0 (centres)": "half0",
+    "viscosity halved (0.25, 1.0)": dict(viscosity_linear=0.25, viscosity_quadratic=1.0),
+    "viscosity off": dict(viscosity_linear=0.0, viscosity_quadratic=0.0),
+    "transfer: PIC/FLIP 0.95": dict(apic=False),
+    "particles per cell 3x3": dict(particles_per_cell=3),
+    "volumetric: per particle (no mean dilatation)": dict(volumetric="particle"),
+    "corner: flat edge rounded, radius h (flat only)": dict(corner_fillet=1.0),
+    "empty-node mass floor 1e-6 (x1000)": dict(mass_floor=1e-6),
+    "container 8R (wall reflection)": dict(container_radius=8 * R),
+}
+
+
+def _run(cfg, velocity, friction=0.0):
+    """Compile, then run once; returns (Result, compile s, run wall s, run CPU s)."""
+    dtype = np.float64
+    args = (cfg, jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, dtype), PARAMS),
+            jax.numpy.asarray(velocity, dtype), jax.numpy.asarray(friction, dtype))
+    cfg.validate(velocity)
+    t0 = time.perf_counter()
+    compiled = _simulate.lower(*args, False).compile()
+    t1, c1 = time.perf_counter(), time.process_time()
+    res = jax.block_until_ready(compiled(*args[1:]))
+    return res, t1 - t0, time.perf_counter() - t1, time.process_time() - c1
+
+
+def filleted_flat(radius, fillet):
+    """A flat nose whose edge is rounded by a quarter circle of radius ``fillet`` (m)."""
+    th = np.linspace(0.0, np.pi / 2, 9)[1:]
+    z = np.concatenate([[0.0], fillet * (1 - np.cos(th))])
+    r = np.concatenate([[radius - fillet], radius - fillet + fillet * np.sin(th)])
+    return jaxpen.Profile(z, r)
+
+
+def _cases(cells, overrides):
+    ov = dict(overrides)
+    fillet = ov.pop("corner_fillet", 0.0) * R / cells
+    flat_nose = filleted_flat(R, fillet) if fillet > 0 else "flat"
+    flat = problems.inverse_experiment(flat_nose, cells_per_radius=cells, **ov)
+    hemi = problems.inverse_experiment("hemisphere", cells_per_radius=cells, **ov)
+    cone = problems.constant_rate("cone", half_angle_deg=30.0, cells_per_radius=cells, **ov)
+    ov.pop("container_radius", None)
+    piston = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=cells,
+                              soil_depth=0.06, headroom=0.01, duration=30e-6,
+                              output_interval=1e-6, **ov)
+    return flat, hemi, cone, piston
+
+
+def measure(cells, overrides, which=("flat", "hemi", "cone", "piston")):
+    """All series at one resolution; returns {series: value} and {case: cost}."""
+    flat, hemi, cone, piston = _cases(cells, overrides)
+    out, cost = {}, {}
+    sigma = float(analytic.piston_shock(276.0, PARAMS).stress)
+    S = np.pi * R**2
+    if "flat" in which:
+        res, tc, tw, tcpu = _run(flat, 276.0)
+        _check(res, "flat", cells)
+        f = np.asarray(res.force)
+        out["flat_qs"] = float(signals.quasi_steady_force(res)) / 1e3
+        out["flat_peak"] = float(signals.peak_force(res, hard=True)) / 1e3
+        out["flat_max_sample"] = float(f.max() / (sigma * S))
+        out["flat_early"] = (f[:10] / 1e3).tolist()
+        cost["flat"] = (tc, tw, tcpu)
+    if "hemi" in which:
+        res, tc, tw, tcpu = _run(hemi, 300.0)
+        _check(res, "hemisphere", cells)
+        out["hemi_qs"] = float(signals.quasi_steady_force(res)) / 1e3
+        cost["hemi"] = (tc, tw, tcpu)
+    if "cone" in which:
+        res, tc, tw, tcpu = _run(cone, 225.0, 0.3)
+        _check(res, "cone", cells)
+        out["cone_cx"] = float(signals.quasi_steady_drag_coefficient(res))
+        cost["cone"] = (tc, tw, tcpu)
+    if "piston" in which:
+        res, tc, tw, tcpu = _run(piston, 276.0)
+        _check(res, "piston", cells)
+        stress = np.asarray(res.force) / S
+        out["piston"] = 100.0 * (stress[np.asarray(res.t) > 10e-6].mean() / sigma - 1.0)
+        cost["piston"] = (tc, tw, tcpu)
+    return out, cost
+
+
+def _check(res, name, cells):
+    if bool(np.asarray(res.unstable).any()):
+        print(f"  WARNING: {name} at {cells} cells/R went unstable (max CFL "
+              f"{float(np.nanmax(np.asarray(res.max_cfl))):.2f})", flush=True)
+
+
+SERIES = [("flat_qs", "flat 276 m/s, quasi-steady (kN)"),
+          ("flat_peak", "flat 276 m/s, peak, 2 µs zero-padded (kN)"),
+          ("hemi_qs", "hemisphere 300 m/s, quasi-steady (kN)"),
+          ("cone_cx", "cone 2β = 60°, 225 m/s, k = 0.3, quasi-steady Cx")]
+
+
+def convergence(args):
+    overrides = {"contact": CONTACTS[args.contact]}
+    rows = {}
+    costs = {}
+    for c in args.resolutions:
+        t0 = time.perf_counter()
+        rows[c], costs[c] = measure(c, overrides)
+        print(f"{c} cells/R done in {time.perf_counter() - t0:.0f} s: "
+              + ", ".join(f"{k} {v:.4g}" for k, v in rows[c].items() if not isinstance(v, list)),
+              flush=True)
+    summary = render(rows, costs, args.contact)
+    return summary
+
+
+def render(rows, costs, contact):
+    """Print the convergence table from the measured rows; return the summary."""
+    cells = sorted(rows)
+    print(f"\ncontact: {contact} ({CONTACTS[contact]!r})")
+    pair = (6, 8) if 6 in rows and 8 in rows else None
+    head = " | ".join(f"{c} cells/R" for c in cells)
+    extra = " | 6 & 8 extrapolated (p = 1)" if pair else ""
+    print(f"| case | {head} | observed order | Richardson{extra} |")
+    print("|---" * (len(cells) + 3 + bool(pair)) + "|")
+    summary = {}
+    for key, label in SERIES:
+        vals = [rows[c][key] for c in cells]
+        p, fstar = observed_order(cells=cells, values=vals)
+        txt = []
+        for v in vals:
+            err = (v / fstar - 1) * 100 if np.isfinite(fstar) else float("nan")
+            txt.append(f"{v:.3g} ({err:+.0f}%)")
+        line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g}"
+        summary[key] = dict(values=vals, order=p, richardson=fstar)
+        if pair:
+            ext = richardson(rows[6][key], rows[8][key], pair)
+            line += f" | {ext:.3g} ({(ext / fstar - 1) * 100:+.1f}%)"
+            summary[key]["extrapolated_6_8"] = ext
+        print(line + " |")
+    vals = [rows[c]["piston"] for c in cells]
+    print("| wide piston plateau vs exact σ (%) | " + " | ".join(f"{v:+.2f}" for v in vals)
+          + " | – | 0 (exact) |" + (" |" if pair else ""))
+    summary["piston"] = dict(values=vals)
+    vals = [rows[c]["flat_max_sample"] for c in cells]
+    print("| flat: largest 1 µs sample / σS | " + " | ".join(f"{v:.2f}" for v in vals)
+          + " | – | ≤ 1.1 (target) |" + (" |" if pair else ""))
+    summary["flat_max_sample"] = dict(values=vals)
+    if 8 in rows and 16 in rows:
+        e8, e16 = np.asarray(rows[8]["flat_early"]), np.asarray(rows[16]["flat_early"])
+        change = np.abs(e16 - e8).max() / np.abs(e16).max()
+        print(f"\nflat early history (1 µs samples of the first 10 µs, kN):\n"
+              f"   8 cells/R {np.round(e8, 1).tolist()}\n  16 cells/R {np.round(e16, 1).tolist()}\n"
+              f"largest change 8 → 16 cells/R: {100 * change:.1f}% of the 16 cells/R maximum")
+        summary["early_change_8_16"] = float(change)
+    print("\ncost per run (compile / run wall / run CPU, s):")
+    for c in cells:
+        print(f"  {c:2d} cells/R: " + "; ".join(
+            f"{k} {v[0]:.1f}/{v[1]:.1f}/{v[2]:.1f}" for k, v in costs[c].items()))
+    summary["cost"] = {str(c): costs[c] for c in cells}
+    summary["rows"] = {str(c): rows[c] for c in cells}
+    return summary
+
+
+def budget(args):
+    base_contact = CONTACTS[args.contact]
+    result = {}
+    keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
+    for c in args.resolutions:
+        base, _ = measure(c, {"contact": base_contact})
+        result[(c, "baseline")] = base
+        print(f"{c} cells/R baseline: " + ", ".join(f"{k} {base[k]:.4g}" for k in keys), flush=True)
+        for name, ov in BUDGET.items():
+            if ov == "half0":
+                ov = dict(contact=jaxpen.ParticlePenalty(half_size=0.0))
+            if ov.get("contact") == base_contact:
+                continue
+            vals, _ = measure(c, {"contact": base_contact, **ov})
+            result[(c, name)] = vals
+            print(f"{c} cells/R {name}: " + ", ".join(
+                f"{k} {(vals[k] / base[k] - 1) * 100 if k != 'piston' else vals[k] - base[k]:+.1f}"
+                + ("%" if k != "piston" else " pt") for k in keys), flush=True)
+    print("\n| switched | " + " | ".join(f"{k} @ {c}" for c in args.resolutions for k in keys) + " |")
+    print("|---" * (1 + len(keys) * len(args.resolutions)) + "|")
+    for name in BUDGET:
+        cells_txt = []
+        for c in args.resolutions:
+            if (c, name) not in result:
+                cells_txt += ["–"] * len(keys)
+                continue
+            base, vals = result[(c, "baseline")], result[(c, name)]
+            for k in keys:
+                if k == "piston":
+                    cells_txt.append(f"{vals[k] - base[k]:+.2f} pt")
+                else:
+                    cells_txt.append(f"{(vals[k] / base[k] - 1) * 100:+.1f}%")
+        print(f"| {name} | " + " | ".join(cells_txt) + " |")
+    return {f"{c}|{n}": v for (c, n), v in result.items()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--resolutions", default="4,6,8,12,16",
+                    type=lambda s: [int(x) for x in s.split(",")])
+    ap.add_argument("--contact", default="penalty", choices=sorted(CONTACTS))
+    ap.add_argument("--budget", action="store_true", help="switch one error source at a time")
+    ap.add_argument("--json", help="write the numbers to this file")
+    ap.add_argument("--table", metavar="JSON", help="re-print the table of an earlier --json run")
+    args = ap.parse_args()
+    if args.table:
+        with open(args.table) as fh:
+            saved = json.load(fh)
+        render({int(c): v for c, v in saved["rows"].items()},
+               {int(c): v for c, v in saved["cost"].items()}, args.contact)
+        return
+    print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    out = budget(args) if args.budget else convergence(args)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1, default=float)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""Resolution studies: Richardson extrapolation and the observed order of convergence.
+
+A resolved force ``F(h)`` of the MPM solver (grid spacing ``h = R / cells_per_radius``)
+behaves as ``F(h) = F* + C h^p + ...`` once the resolution is in its asymptotic range.  The
+penetration forces converge at first order (``p ≈ 1``, measured in
+``benchmarks/convergence.py``: the soil within about a cell of the body surface moves with it,
+which widens the body by O(h)), so two runs at coarse resolutions give a far better estimate of
+``F*`` than one run at a fine one, at a fraction of its cost.
+
+Both functions are plain arithmetic on their inputs: they work on Python floats, NumPy arrays
+and JAX arrays alike, under ``jit``, ``vmap`` and ``grad`` (the extrapolated gradient is the
+extrapolation of the gradients).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["richardson", "observed_order"]
+
+
+def richardson(coarse, fine, cells: tuple[float, float], order: float = 1.0):
+    """Richardson extrapolation to zero grid spacing from two resolutions.
+
+    ``F* = F_fine + (F_fine - F_coarse) / (r^p - 1)`` with ``r = cells[1] / cells[0]`` the
+    refinement ratio and ``p = order``.  With the default first order and cells (6, 8):
+    ``F* = 4 F_8 - 3 F_6``.  Independent noise of the two runs is amplified by
+    ``sqrt(r^2p + 1) / (r^p - 1)`` (×5 for (6, 8)): use it on smooth quantities (window means,
+    filtered peaks), not on raw samples.
+
+    Args:
+        coarse, fine: the quantity at ``cells[0]`` and ``cells[1]`` cells per radius (any unit;
+            arrays broadcast).
+        cells: the two resolutions, cells per radius, ``cells[1] > cells[0]``.
+        order: the order of convergence p (default 1, the solver's observed order).
+
+    Returns:
+        The extrapolated value, same unit and shape as the inputs.
+    """
+    c0, c1 = float(cells[0]), float(cells[1])
+    if not c1 > c0 > 0:
+        raise ValueError(f"cells must be two increasing positive resolutions (got {cells!r})")
+    ratio = (c1 / c0) ** float(order)
+    return fine + (fine - coarse) / (ratio - 1.0)
+
+
+def observed_order(values, cells, bracket=(0.05, 6.0)) -> tuple[float, float]:
+    """Observed order and extrapolated value from the three finest of several resolutions.
+
+    Solves ``F(h) = F* + C h^p`` through the three points exactly (bisection in ``p``; the
+    refinement ratios need not be equal).
+
+    Args:
+        values: the quantity at each resolution (sequence of floats).
+        cells: the resolutions, cells per radius, increasing (same length).
+        bracket: the range of orders searched.
+
+    Returns:
+        ``(p, F*)``; ``(nan, nan)`` when the three finest values are not monotone or no order
+        in ``bracket`` fits (the resolutions are not in the asymptotic range).
+    """
+    c = np.asarray(cells, float)[-3:]
+    f = np.asarray(values, float)[-3:]
+    if c.shape != (3,) or f.shape != (3,) or np.any(np.diff(c) <= 0):
+        raise ValueError("observed_order needs at least three increasing resolutions and values")
+    h = 1.0 / c
+    d1, d2 = f[0] - f[1], f[1] - f[2]
+    if d1 == 0 or d2 == 0 or np.sign(d1) != np.sign(d2):
+        return float("nan"), float("nan")
+    target = d1 / d2
+
+    def g(p):
+        return (h[0] ** p - h[1] ** p) / (h[1] ** p - h[2] ** p) - target
+
+    lo, hi = bracket
+    if g(lo) * g(hi) > 0:
+        return float("nan"), float("nan")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if g(lo) * g(mid) <= 0:
+            hi = mid
+        else:
+            lo = mid
+    p = 0.5 * (lo + hi)
+    C = d2 / (h[1] ** p - h[2] ** p)
+    return float(p), float(f[2] - C * h[2] ** p)

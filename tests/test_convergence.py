@@ -1,0 +1,36 @@
+"""Richardson extrapolation and the observed order (jaxpen.convergence) on synthetic series."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpen.convergence import observed_order, richardson
+
+
+@pytest.mark.parametrize("p", [0.7, 1.0, 2.0])
+def test_observed_order_recovers_a_power_law_with_unequal_ratios(p):
+    cells = [4, 6, 8, 12, 16]
+    values = [50.0 + 30.0 * (1.0 / c) ** p for c in cells]
+    order, limit = observed_order(values, cells)
+    np.testing.assert_allclose(order, p, rtol=1e-9)
+    np.testing.assert_allclose(limit, 50.0, rtol=1e-9)
+
+
+def test_observed_order_refuses_non_monotone_series():
+    assert np.isnan(observed_order([60.0, 62.0, 61.0], [8, 12, 16])[0])
+    with pytest.raises(ValueError, match="three increasing"):
+        observed_order([1.0, 2.0], [8, 12])
+
+
+def test_richardson_is_exact_for_its_order_and_differentiable():
+    f = lambda c, a: a * (50.0 + 30.0 / c)  # noqa: E731  first order in h = 1/c
+    np.testing.assert_allclose(richardson(f(6, 1.0), f(8, 1.0), (6, 8)), 50.0, rtol=1e-12)
+    np.testing.assert_allclose(richardson(f(6, 1.0), f(8, 1.0), (6, 8)),
+                               4 * f(8, 1.0) - 3 * f(6, 1.0), rtol=1e-12)
+    g = jax.grad(lambda a: richardson(f(6, a), f(8, a), (6, 8)))(jnp.asarray(2.0))
+    np.testing.assert_allclose(g, 50.0, rtol=1e-12)
+    second = (50.0 + 30.0 / 36, 50.0 + 30.0 / 64)
+    np.testing.assert_allclose(richardson(*second, (6, 8), order=2), 50.0, rtol=1e-12)
+    with pytest.raises(ValueError, match="increasing"):
+        richardson(1.0, 2.0, (8, 6))
