@@ -174,11 +174,18 @@ def render(rows, costs, contact):
     for key, label in SERIES:
         vals = [rows[c][key] for c in cells]
         p, fstar = observed_order(cells=cells, values=vals)
+        note = ""
+        if not 0.5 <= p <= 3.0:
+            # No asymptotic range in the three finest (or noise dominates their differences):
+            # extrapolate the two finest at first order, the solver's order elsewhere.
+            note = f" (3-point order {p:.2f}: p = 1 assumed)"
+            fstar = richardson(vals[-2], vals[-1], (cells[-2], cells[-1]))
+            p = float("nan")
         txt = []
         for v in vals:
             err = (v / fstar - 1) * 100 if np.isfinite(fstar) else float("nan")
             txt.append(f"{v:.3g} ({err:+.0f}%)")
-        line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g}"
+        line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g}{note}"
         summary[key] = dict(values=vals, order=p, richardson=fstar)
         if pair:
             ext = richardson(rows[6][key], rows[8][key], pair)

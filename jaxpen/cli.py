@@ -91,6 +91,10 @@ def _common(p):
                    help="simulated time, s, a whole number of 1 µs output intervals")
     p.add_argument("--filter-width", type=num(0, None, lo_open=True, unit="s"), default=None,
                    help="Gaussian filter width (s) of the force record; the peak depends on it")
+    p.add_argument("--contact", choices=tuple(_CONTACTS), default="penalty",
+                   help="body-soil contact: penalty forces on the particles (default), the node "
+                        "band of earlier versions, or nodes engaged by the particles' gap "
+                        "(docs/contact.md)")
     p.add_argument("--float32", action="store_true", help="single precision (faster)")
     p.add_argument("--force", action="store_true",
                    help="run even above the memory budget "
@@ -189,8 +193,12 @@ def _json_safe(x):
     return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
+_CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
+             "detected": "ParticleDetectedNodeContact"}
+
+
 def _config(args, max_velocity, snapshot_times=()):
-    from . import problems
+    from . import contact, problems
     from .drives import ConstantVelocity, FreeFlight
     from .rod import MeasuringRod
 
@@ -202,6 +210,7 @@ def _config(args, max_velocity, snapshot_times=()):
     return problems.constant_rate(nose, drive=drive, cells_per_radius=args.cells_per_radius,
                                   duration=args.duration, max_velocity=max_velocity,
                                   snapshot_times=tuple(snapshot_times),
+                                  contact=getattr(contact, _CONTACTS[args.contact])(),
                                   dtype="float32" if args.float32 else "float64")
 
 
