@@ -83,7 +83,9 @@ def test_vmap_equals_loop_and_conservation():
 def test_elastic_wave_speed():
     # small amplitude, elastic branch: a linear loading law (n = 1) and enough cohesion that the
     # deviator stays below the cap; the wave speed in uniaxial strain is sqrt(f' + 4G/(3 rho)).
-    pe = P.replace(n=1.0, cohesion=1e6)
+    # With n = 1 the paper's M = 2.1 GPa would make the Bézier junction non-monotone (refused):
+    # M = 1.9 GPa keeps the whole loading curve monotone.
+    pe = P.replace(n=1.0, M=1.9e9, cohesion=1e6)
     u = 1.0
     r = column.piston(u, pe, cells=200, snapshot_times=SNAPSHOTS_200)
     v_cell = 0.5 * (r.velocity[:, 1:] + r.velocity[:, :-1])
