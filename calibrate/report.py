@@ -170,6 +170,10 @@ def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
     start = result.start if start is None else start
     out = result.to_json(used, start=start, true=true)
     out["plots"] = [os.path.basename(p) for p in paths]
+    # Units of everything above: constants (dimensionless where not listed), SI measured values.
+    out["units"] = {"params": {n: _UNITS.get(n, "1") for n in out.get("params", {})},
+                    "peak_force": "N", "quasi_steady_force": "N", "drag_coefficient": "1",
+                    "velocity": "m/s", "residuals": "1 (in units of the stated uncertainty)"}
     tmp = os.path.join(out_dir, "result.json.tmp")
     with open(tmp, "w") as fh:
         json.dump(out, fh, indent=1, default=_default)

@@ -126,8 +126,11 @@ def test_cli_fits_and_writes_the_results(tmp_path, capsys):
                      "--out", str(out), "--max-iter", "20", "--no-progress"])
     assert code == 0
     res = json.loads((out / "result.json").read_text())
-    for key in ("params", "stderr", "correlation", "residuals", "identifiability", "start"):
+    for key in ("params", "stderr", "correlation", "residuals", "identifiability", "start",
+                "units"):
         assert key in res
+    assert res["units"]["params"] == {"A": "m/s", "B": "1"}
+    assert res["units"]["peak_force"] == "N"
     assert res["params"]["A"] == pytest.approx(500.0, rel=1e-3)
     assert res["params"]["B"] == pytest.approx(2.4, rel=1e-3)
     assert (out / "summary.md").exists() and (out / "fit_flat.png").exists()
