@@ -5,13 +5,16 @@ The public API; everything else lives in private or topical modules:
 * soil model: :class:`SandParams`, :mod:`jaxpen.soil`;
 * the 2D axisymmetric MPM solver: :class:`SimConfig`, noses, drives, :func:`simulate`,
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
+* body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
+  :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.contact`;
+* resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; analytic relations and the exact shock:
   :mod:`jaxpen.analytic`; the 1D verification column: :mod:`jaxpen.column`;
 * scale-out: :func:`sharded_vmap`; ParaView output: :mod:`jaxpen.vtk`; figures:
   :mod:`jaxpen.plots`.
 """
 
-from . import analytic, problems, signals, soil
+from . import analytic, convergence, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import SimConfig
 from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
@@ -26,6 +29,6 @@ __all__ = [
     "SimConfig", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
     "NodeBandContact", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
-    "SandParams", "soil", "analytic", "problems", "signals",
+    "SandParams", "soil", "analytic", "problems", "signals", "convergence",
 ]
 __version__ = "0.1.0"
