@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input)."""
     args = parse_args(argv)
     import jax
-    jax.config.update("jax_enable_x64", True)  # calibration runs in float64 (DESIGN.md §2)
+    jax.config.update("jax_enable_x64", True)  # calibration runs in float64: the gradient checks and LM steps need it
 
     from jaxpen import soil
     from jaxpen.soil import SandParams

@@ -40,7 +40,7 @@ from .model import Model, make_model
 __all__ = ["ParameterSpace", "FitResult", "fit", "residual_function", "DEFAULT_FREE",
            "TRANSFORMS", "StateMismatch", "StateFileError"]
 
-#: The constants DESIGN.md §8 asks the calibration to fit.
+#: The soil constants the calibration fits (the paper's M, n, A, B, G, alpha).
 DEFAULT_FREE = ("M", "n", "A", "B", "G", "alpha")
 
 #: ``name -> ("log", x_ref)`` or ``("logit", lo, hi)``.  ``B``'s upper bound is also capped below

@@ -8,7 +8,7 @@ A model turns a test set into a pure function ``predict(params) -> Float[Array, 
   that share a nose are batched with ``jax.vmap``; the quantities are read with
   :mod:`jaxpen.signals` (filter width :data:`jaxpen.signals.DEFAULT_FILTER_WIDTH`).
 * :class:`AnalyticModel` (``"analytic"``): the paper's closed forms — flat-nose peak
-  ``= piston_shock(V).stress × π R²`` (first-impact contact pressure, DESIGN.md §3.5);
+  ``= piston_shock(V).stress × π R²`` (first-impact contact pressure: the exact uniaxial-strain shock);
   quasi-steady force of a flat end or a hemisphere from (3.1) with ``Cx = 1``; a cone's drag
   coefficient from (3.2) with the shock density of (3.6) ("refined") and its force
   ``Cx ½ ρ0 V² π R²`` (a fully immersed cone at constant speed: peak and quasi-steady read

@@ -126,7 +126,7 @@ class SimConfig(eqx.Module):
 
 def uniaxial_shock(velocity: float, params: soil.SandParams | None = None,
                    strength: bool = True) -> tuple[float, float]:
-    """Exact uniaxial-strain shock for a piston at ``velocity`` (m/s), DESIGN.md §3.5 (numpy).
+    """Exact uniaxial-strain shock for a piston at ``velocity`` (m/s) (numpy).
 
     Returns ``(rho, sigma)``: shock density (kg/m³) and axial compressive stress (Pa), solving
     ``sigma(rho) (1/rho0 - 1/rho) = U²`` with ``sigma = p + q`` and ``q`` integrated along the

@@ -1,4 +1,4 @@
-"""Force signals read from a simulation :class:`~jaxpen.Result` (DESIGN.md §6).
+"""Force signals read from a simulation :class:`~jaxpen.Result`.
 
 The raw contact force of an explicit solver fluctuates from step to step, and the *peak* of a
 force record depends on the bandwidth of whatever measured it: in the project's prototype, box

@@ -1,4 +1,4 @@
-"""Axisymmetric material point method (DESIGN.md §4–5), private to :mod:`jaxpen`.
+"""Axisymmetric material point method, private to :mod:`jaxpen`.
 
 One concept per module: ``state`` (the pytrees carried by the time loop), ``shapes``
 (quadratic B-spline stencils with the axis mirror), ``transfers`` (particle-to-grid and
