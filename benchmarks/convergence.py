@@ -54,7 +54,7 @@ CONTACTS = {
 BUDGET = {
     "contact: node band (1 cell)": dict(contact=jaxpen.NodeBandContact()),
     "contact: particle-detected nodes": dict(contact=jaxpen.ParticleDetectedNodeContact()),
-    "contact: penalty, half-size 0 (centres)": "half0",
+    "contact: penalty, half-size 0 (centres)": dict(contact=jaxpen.ParticlePenalty(half_size=0.0)),
     "viscosity halved (0.25, 1.0)": dict(viscosity_linear=0.25, viscosity_quadratic=1.0),
     "viscosity off": dict(viscosity_linear=0.0, viscosity_quadratic=0.0),
     "transfer: PIC/FLIP 0.95": dict(apic=False),
@@ -225,8 +225,6 @@ def budget(args):
         result[(c, "baseline")] = base
         print(f"{c} cells/R baseline: " + ", ".join(f"{k} {base[k]:.4g}" for k in keys), flush=True)
         for name, ov in BUDGET.items():
-            if ov == "half0":
-                ov = dict(contact=jaxpen.ParticlePenalty(half_size=0.0))
             if ov.get("contact") == base_contact:
                 continue
             vals, _ = measure(c, {"contact": base_contact, **ov})
