@@ -3,22 +3,31 @@
 Public API::
 
     tests = calibrate.load_tests("my_tests.csv")            # validated, every problem at once
+    # the main job: the MPM solver itself, coarse to fine, each stage from the previous answer
+    stages = [calibrate.Stage(calibrate.AnalyticModel()),
+              calibrate.Stage(calibrate.MPMModel(resolution=4)),
+              calibrate.Stage(calibrate.MPMModel(resolution=6))]
+    staged = calibrate.fit_stages(tests, stages, free=("A", "B", "alpha"),
+                                  state_dir="out/fit")     # resumable, stage by stage
+    staged.final.stderr, staged.discretisation              # the two uncertainties
+    calibrate.write_report(staged.final, tests, "out/fit", staged=staged)
+
     result = calibrate.fit(tests, model="analytic", free=("M", "n", "A", "B", "G", "alpha"),
-                           optimizer="lm", state_dir="out/fit")   # resumable
-    calibrate.write_report(result, tests, "out/fit")        # result.json, summary.md, plots
+                           optimizer="lm", state_dir="out/fit1")  # one model, resumable
 
 Command line: ``jaxpen-calibrate DATA.csv --free M,n,A,B,G,alpha --model analytic --out DIR``.
 """
 
 from .data import DataError, Measurement, TestSet, load_tests
 from .fit import DEFAULT_FREE, FitResult, ParameterSpace, StateMismatch, fit, residual_function
-from .model import AnalyticModel, MPMModel, Model, PistonModel, make_model, mpm_available
+from .model import AnalyticModel, MPMModel, Model, PistonModel, make_model
 from .report import write_report
+from .stages import Stage, StagedFit, fit_stages
 
 __all__ = ["load_tests", "TestSet", "Measurement", "DataError", "fit", "FitResult",
            "ParameterSpace", "residual_function", "StateMismatch", "DEFAULT_FREE", "Model",
-           "AnalyticModel", "PistonModel", "MPMModel", "make_model", "mpm_available",
-           "write_report", "data_path"]
+           "AnalyticModel", "PistonModel", "MPMModel", "make_model", "Stage",
+           "StagedFit", "fit_stages", "write_report", "data_path"]
 
 
 def data_path(name: str = "twin.csv") -> str:

@@ -7,6 +7,12 @@ Example::
     jaxpen-calibrate fig9_cone30_peak.csv --nose cone --half-angle 30 \\
         --quantity peak_force --uncertainty 10% --source "digitised, Fig. 9" --model analytic
 
+With ``--model mpm`` the fit is multi-fidelity (:mod:`calibrate.stages`): the analytic
+surrogate first, then the MPM solver at each ``--resolution`` in turn (e.g. ``4,6``), each
+stage from the previous answer; with two or more resolutions the table gives every constant's
+discretisation uncertainty (its shift between the two finest) beside its statistical error.
+Every iteration prints its time and the time left; ``--resume`` continues across stages.
+
 Bad input (unreadable file, bad rows, unknown or repeated constants, an option given twice,
 an option that does not apply to the model, an output folder that cannot be written, a state
 of another fit or a corrupted one) prints one line per problem to stderr and exits with status
@@ -36,9 +42,9 @@ def _parser():
                    help="comma-separated constants to fit (default M,n,A,B,G,alpha)")
     p.add_argument("--model", default="analytic", choices=("mpm", "analytic", "piston"),
                    help="forward model (default analytic: seconds; mpm: the full solver)")
-    p.add_argument("--resolution", type=num(validation.MIN_CELLS_PER_RADIUS, None, integer=True,
-                                            hint=validation.HINTS["cells_per_radius"]),
-                   help="MPM cells per nose radius (model mpm only; default 6)")
+    p.add_argument("--resolution", type=_resolutions,
+                   help="MPM cells per nose radius, one value or several coarse to fine, e.g. "
+                        "4,6 (model mpm only; default 4,6)")
     p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
                    help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
     p.add_argument("--force", action="store_true",
@@ -68,6 +74,18 @@ def _parser():
                                         hint=validation.HINTS["radius"]),
                    help="body radius, m (default 0.01)")
     return p
+
+
+def _resolutions(text):
+    """``"4,6"`` -> ``(4, 6)``: integers >= the minimum, increasing."""
+    import argparse
+    one = validation.arg_number(validation.MIN_CELLS_PER_RADIUS, None, integer=True,
+                                hint=validation.HINTS["cells_per_radius"])
+    values = tuple(one(t.strip()) for t in text.split(","))
+    if any(b <= a for a, b in zip(values, values[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r}: give the resolutions coarse to fine, each "
+                                         "once (e.g. 4,6)")
+    return values
 
 
 def parse_args(argv=None):
@@ -144,12 +162,13 @@ def _mpm_cost(model, tests, n_free, force):
         groups.setdefault(m.configuration, set()).add(m.velocity)
     worst = None
     for (nose, half, radius), velocities in groups.items():
-        v = sorted(velocities)
-        cfg = model.config(nose, half, radius, v)
-        validation.check_run(cfg, SandParams(), v, 0.0)
-        cost = validation.estimate_cost(cfg, batch=len(v), tangents=n_free)
-        worst = cost if worst is None or cost.memory > worst.memory else worst
-    print(f"estimate (one Jacobian, largest nose group, {n_free} tangents): {worst.summary()}")
+        for v in model.batches(model.nose(nose, half, radius), velocities):
+            cfg = model.config(nose, half, radius, v)
+            validation.check_run(cfg, SandParams(), v, 0.0)
+            cost = validation.estimate_cost(cfg, batch=len(v), tangents=n_free)
+            worst = cost if worst is None or cost.memory > worst.memory else worst
+    print(f"estimate (one Jacobian, largest batch, {n_free} tangents, "
+          f"{model.resolution} cells/R): {worst.summary()}")
     validation.check_memory(worst, force=force)
 
 
@@ -186,17 +205,30 @@ def main(argv=None) -> int:
         problems.append(f"cannot read {args.data}: {e.strerror or e}")
     if problems:
         return _fail(problems)
+    staged = None
     try:
         if args.model == "mpm":
-            model = make_model("mpm", resolution=args.resolution or 6,
-                               max_duration=args.max_duration or 400e-6)
-            _mpm_cost(model, tests.select(model.supported(tests)), len(free), args.force)
+            from .stages import Stage, fit_stages
+            resolutions = args.resolution or (4, 6)
+            models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6)
+                      for c in resolutions]
+            for m in models:
+                _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force)
+            model = models[-1]
+            stages = [Stage(make_model("analytic"), max_iter=args.max_iter)]
+            stages += [Stage(m, max_iter=args.max_iter) for m in models]
+            staged = fit_stages(tests, stages, free=free, start=start or None,
+                                optimizer=args.optimizer, state_dir=args.out, resume=args.resume,
+                                progress=not args.no_progress, ftol=1e-3, xtol=1e-3,
+                                learning_rate=0.05 if args.learning_rate is None
+                                else args.learning_rate)
+            result = staged.final
         else:
             model = make_model(args.model)
-        result = fit(tests, model, free=free, start=start or None, optimizer=args.optimizer,
-                     max_iter=args.max_iter, state_dir=args.out, resume=args.resume,
-                     progress=not args.no_progress,
-                     learning_rate=0.05 if args.learning_rate is None else args.learning_rate)
+            result = fit(tests, model, free=free, start=start or None, optimizer=args.optimizer,
+                         max_iter=args.max_iter, state_dir=args.out, resume=args.resume,
+                         progress=not args.no_progress,
+                         learning_rate=0.05 if args.learning_rate is None else args.learning_rate)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the state after the last finished iteration is in {args.out}; "
               "continue with the same command plus --resume", file=sys.stderr)
@@ -209,8 +241,15 @@ def main(argv=None) -> int:
         print(f"note: model '{model.name}' cannot predict {len(result.skipped)} row(s); "
               f"skipped (listed in result.json): {result.skipped[0]['why']}", file=sys.stderr)
     used = tests.select(model.supported(tests))
-    write_report(result, used, args.out, model=model, plots=not args.no_plots)
-    print(summary_table(result, start=result.start))
+    write_report(result, used, args.out, model=model, plots=not args.no_plots, staged=staged)
+    if staged is not None:
+        for st in staged.stages:
+            print(f"stage {st['name']}: {st['iterations']} iterations, {st['elapsed_s']:.0f} s")
+    print(summary_table(result, start=result.start,
+                        discretisation=staged.discretisation if staged else None))
+    if staged is not None and staged.discretisation is None:
+        print("(one MPM resolution: give two, e.g. --resolution 4,6, for the discretisation "
+              "uncertainty)")
     print(f"{result.message}; loss {result.loss:.4g} after {result.iterations} iterations; "
           f"results in {os.path.join(args.out, 'result.json')}")
     for d in result.undetermined:

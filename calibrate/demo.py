@@ -1,24 +1,26 @@
-"""`make demo`: a twin-experiment calibration, with a short soil summary first.
+"""`make demo`: calibration through the MPM solver itself, on synthetic data made by the solver
+at a finer resolution (a twin experiment), with both uncertainties of every constant.
 
-The synthetic twin data (``calibrate/data``; synthetic, NOT measurements) were made with the
-paper's constants.  The demo fits M, n, A, B, G, alpha from a start 30 % off the true values
-(M, A, G × 1.3; n, B, alpha × 0.7) with Levenberg–Marquardt, prints the fitted table beside
-the true values and the directions the data cannot determine, then (stage 2) holds those
-constants at the paper's values and refits the rest.  Writes ``result.json``, ``summary.md``
-and plots to ``out/demo_calibration`` (stage 2 in its ``stage2/``).
+The data, ``calibrate/data/twin.csv`` (SYNTHETIC, NOT measurements; see its header): flat,
+hemisphere and 30° cone noses (R = 1 cm) at 200, 300 and 400 m/s, peak and quasi-steady forces
+(the cone: peak force and drag coefficient), made by the MPM solver at 16 cells per radius
+with the paper's constants and 4 % noise.
 
-Model choice (``--model`` or the environment variable ``JAXPEN_DEMO_MODEL``):
+The demo fits the constants these data determine — A, B and alpha, per the identifiability
+analysis recorded in ``benchmarks/README.md`` — and holds M, n and G at stated values (here
+the paper's, which in a twin experiment are the truth: said so in the output).  From a start
+30 % off, three stages each start from the previous answer (:mod:`calibrate.stages`):
 
-* ``analytic`` (default): the paper's closed forms fitted to ``twin_analytic.csv`` (the
-  surrogate's own twin, so the truth is recoverable up to noise) — about a minute on 2 cores;
-* ``mpm``: the MPM solver at ``--resolution`` (default 4 cells per radius) fitted to the MPM
-  twin ``twin.csv`` (made at 6 cells per radius, see its header) at 100, 250, 400 m/s: the gap between the
-  two resolutions shows up as a bias of the fitted constants.  Slow on a CPU: measured on 2
-  cores, the forward runs of the 3 flat-nose tests took 17 s and their 6-tangent Jacobian
-  240 s (with compilation), so one LM iteration over the 4 noses is ~15 min — use a GPU;
-* ``piston``: flat-nose peaks only (A, B, n).
+1. the analytic surrogate (seconds), on the rows it can predict;
+2. the MPM model at 4 cells per radius;
+3. the MPM model at 6 cells per radius.
 
-An interrupted demo resumes where it stopped with ``--resume``.
+It prints the table (true, start, fitted, statistical and discretisation uncertainty) and
+writes ``result.json``, ``summary.md`` and plots to ``out/demo_calibration``.  An interrupted
+demo continues where it stopped with ``--resume`` (stage by stage, iteration by iteration).
+
+``--model analytic`` runs the earlier demo instead: the analytic surrogate fitted to its own
+twin ``twin_analytic.csv`` (all six constants, then the determined ones), about a minute.
 """
 
 from __future__ import annotations
@@ -37,7 +39,9 @@ from jaxpen import SandParams, soil  # noqa: E402
 
 FREE = ("M", "n", "A", "B", "G", "alpha")
 OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
-MPM_VELOCITIES = (100.0, 250.0, 400.0)
+#: what the MPM twin determines (the identifiability analysis); M, n, G held
+MPM_FREE = ("A", "B", "alpha")
+MPM_RESOLUTIONS = (4, 6)
 
 
 def soil_summary(params: SandParams) -> None:
@@ -49,51 +53,108 @@ def soil_summary(params: SandParams) -> None:
           f"{float(c[0]):.1f} m/s at rho1, {float(c[1]):.1f} m/s at rho4")
 
 
-def main(argv=None) -> int:
+def mpm_demo(a) -> int:
+    """The MPM calibration (the default ``make demo``)."""
     import calibrate
     from calibrate.report import summary_table, write_report
 
+    t0 = time.perf_counter()
+    true_params = SandParams()
+    soil_summary(true_params)
+    path = calibrate.data_path("twin.csv")
+    tests = calibrate.load_tests(path)
+    true = {k: float(getattr(true_params, k)) for k in MPM_FREE}
+    start = {k: true[k] * OFFSETS[FREE.index(k)] for k in MPM_FREE}
+    print(f"\nTwin experiment: {len(tests)} rows of SYNTHETIC data from {os.path.basename(path)}")
+    for src in sorted({m.source for m in tests}):
+        print(f"  source: {src}")
+    held = [k for k in FREE if k not in MPM_FREE]
+    print(f"Fitting {', '.join(MPM_FREE)} (what these data determine); {', '.join(held)} held "
+          "at the paper's values (in this twin experiment: the truth)")
+    print("Stages: analytic surrogate, then MPM at "
+          + " and ".join(f"{c} cells/R" for c in a.resolutions)
+          + ", each from the previous answer; start 30 % off the truth\n")
+    stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
+    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c), max_iter=a.max_iter)
+               for c in a.resolutions]
+    staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
+                                  state_dir=a.out, resume=a.resume, progress=not a.no_progress,
+                                  ftol=1e-3, xtol=1e-3, gtol=1e-6)
+    final = staged.final
+    model = stages[-1].model
+    used = tests.select(model.supported(tests))
+    write_report(final, used, a.out, model=model, start=start, true=true,
+                 plots=not a.no_plots, staged=staged)
+    print()
+    for st in staged.stages:
+        print(f"  {st['name']:>9}: {st['iterations']:2d} iterations, {st['elapsed_s']:5.0f} s, "
+              "reduced chi^2 " + f"{st['chi2_reduced']:.3g}; "
+              + ", ".join(f"{n} = {st['params'][n]:.4g}" for n in MPM_FREE))
+    print()
+    print(summary_table(final, start=start, true=true, discretisation=staged.discretisation))
+    print("\nstat. err: the linearised standard error of the last stage (the data's noise); "
+          "discr. err: the shift of the\nfitted value between the last two resolutions "
+          f"({' and '.join(str(c) for c in a.resolutions)} cells/R), the model's own error; "
+          "comb.: both in quadrature")
+    inside = [n for n in MPM_FREE if staged.combined.get(n)
+              and abs(final.params[n] - true[n]) <= staged.combined[n]]
+    print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "
+          "uncertainty of the truth")
+    if final.undetermined:
+        print("not determined by these data: " + "; ".join(d["direction"]
+                                                           for d in final.undetermined))
+    print(f"results: {os.path.join(a.out, 'result.json')}, summary.md, fit_*.png")
+    print(f"\ndemo total: {time.perf_counter() - t0:.0f} s (MPM calibration, compilation "
+          "included)")
+    return 0
+
+
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="twin-experiment calibration demo")
-    p.add_argument("--model", default=os.environ.get("JAXPEN_DEMO_MODEL", "analytic"),
-                   choices=("analytic", "mpm", "piston"))
-    p.add_argument("--resolution", type=int,
-                   default=int(os.environ.get("JAXPEN_DEMO_RESOLUTION", "4")))
-    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--model", default=os.environ.get("JAXPEN_DEMO_MODEL", "mpm"),
+                   choices=("mpm", "analytic", "piston"))
+    p.add_argument("--resolutions", default=",".join(map(str, MPM_RESOLUTIONS)),
+                   help="MPM cells per radius of the MPM stages, coarse to fine (default 4,6)")
+    p.add_argument("--max-iter", type=int, default=None,
+                   help="iterations per stage (default: 8 per MPM stage, 30 for analytic)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-plots", action="store_true")
     a = p.parse_args(argv)
+    if a.model == "mpm":
+        a.resolutions = tuple(int(c) for c in a.resolutions.split(","))
+        a.max_iter = 8 if a.max_iter is None else a.max_iter
+        return mpm_demo(a)
+    a.max_iter = 30 if a.max_iter is None else a.max_iter
+    return surrogate_demo(a)
+
+
+def surrogate_demo(a) -> int:
+    """The analytic (or piston) surrogate fitted to its own twin: ``--model analytic``."""
+    import calibrate
+    from calibrate.report import summary_table, write_report
 
     true_params = SandParams()
     soil_summary(true_params)
-    if a.model == "mpm" and not calibrate.mpm_available():
-        print("  (jaxpen.simulate is not available: falling back to the analytic model)")
-        a.model = "analytic"
-    data_file = "twin.csv" if a.model == "mpm" else "twin_analytic.csv"
-    path = calibrate.data_path(data_file)
-    if not os.path.exists(path):
-        print(f"  ({data_file} is missing: using twin_analytic.csv)")
-        path = calibrate.data_path("twin_analytic.csv")
+    path = calibrate.data_path("twin_analytic.csv")
     tests = calibrate.load_tests(path)
-    if a.model == "mpm":
-        tests = tests.select([m.velocity in MPM_VELOCITIES for m in tests])
-    model = calibrate.make_model(a.model, resolution=a.resolution if a.model == "mpm" else None)
+    model = calibrate.make_model(a.model)
     true = {k: float(getattr(true_params, k)) for k in FREE}
     start = {k: v * f for (k, v), f in zip(true.items(), OFFSETS)}
     sources = sorted({m.source for m in tests})
     print(f"\nTwin experiment: {len(tests)} rows of SYNTHETIC data from {os.path.basename(path)}")
     for s in sources:
         print(f"  source: {s}")
-    print(f"Fitting {','.join(FREE)} with model '{a.model}'"
-          + (f" at {a.resolution} cells per radius" if a.model == "mpm" else "")
-          + " from a start 30 % off the true constants (Levenberg-Marquardt)")
+    print(f"Fitting {','.join(FREE)} with model '{a.model}' from a start 30 % off the true "
+          "constants (Levenberg-Marquardt)")
     t0 = time.perf_counter()
     result = calibrate.fit(tests, model, free=FREE, start=start, optimizer="lm",
                            max_iter=a.max_iter, state_dir=a.out, resume=a.resume,
                            progress=not a.no_progress)
     elapsed = time.perf_counter() - t0
     used = tests.select(model.supported(tests))
-    write_report(result, used, a.out, model=model, start=start, true=true)
+    write_report(result, used, a.out, model=model, start=start, true=true, plots=not a.no_plots)
     print()
     print(summary_table(result, start=start, true=true))
     print(f"\n{result.message}; {result.iterations} iterations; loss {result.loss:.4g} over "

@@ -153,9 +153,10 @@ class ParameterSpace:
                          for i, n in enumerate(self.free)])
 
 
-def residual_function(tests: TestSet, model: Model, space: ParameterSpace):
-    """``r(u) = (value - model(u)) / uncertainty``, shape ``(len(tests),)``, a jittable function."""
-    predict = model.predictor(tests)
+def residual_function(tests: TestSet, model: Model, space: ParameterSpace, key=None):
+    """``r(u) = (value - model(u)) / uncertainty``, shape ``(len(tests),)``, a jittable function
+    (compiled for the model's static ``key``, see :meth:`Model.static_key`)."""
+    predict = model.predictor(tests, key)
     values = jnp.asarray(tests.values)
     unc = jnp.asarray(tests.uncertainties)
 
@@ -168,18 +169,55 @@ def residual_function(tests: TestSet, model: Model, space: ParameterSpace):
 _COMPILED: dict = {}
 
 
-def _compiled(tests, model, space):
+def _compiled(tests, model, space, key=None):
     """Jitted residual and (residual, Jacobian) functions, cached per (data, model, free
-    constants) so that a resumed or repeated fit in the same process does not recompile."""
-    key = json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
-                      space.describe(), repr(space.base)], default=str)
-    if key not in _COMPILED:
+    constants, static key) so that a resumed or repeated fit in the same process does not
+    recompile."""
+    cache_key = json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
+                            space.describe(), repr(space.base), repr(key)], default=str)
+    if cache_key not in _COMPILED:
         if len(_COMPILED) > 8:
             _COMPILED.clear()
-        residuals, predict = residual_function(tests, model, space)
-        _COMPILED[key] = (residuals, predict, jax.jit(residuals),
-                          jax.jit(lambda u: (residuals(u), jax.jacfwd(residuals)(u))))
-    return _COMPILED[key]
+        residuals, predict = residual_function(tests, model, space, key)
+        _COMPILED[cache_key] = (residuals, predict, jax.jit(residuals),
+                                jax.jit(lambda u: (residuals(u), jax.jacfwd(residuals)(u))))
+    return _COMPILED[cache_key]
+
+
+class _Evaluator:
+    """Residuals and Jacobian at a concrete ``u`` (NumPy in, NumPy out), each through the
+    compilation for the model's static key at ``u`` (for the MPM model: the time step of the
+    trial constants)."""
+
+    def __init__(self, tests, model, space):
+        self.tests, self.model, self.space = tests, model, space
+        self._last = None  # (u, r, J) of the latest Jacobian evaluation
+
+    def _functions(self, u):
+        u = jnp.asarray(u)
+        key = self.model.static_key(self.tests, self.space.to_params(u))
+        return _compiled(self.tests, self.model, self.space, key), u
+
+    def residuals(self, u):
+        (_, _, res_jit, _), u = self._functions(u)
+        return np.asarray(res_jit(u))
+
+    def residuals_and_jacobian(self, u):
+        u_np = np.asarray(u, dtype=float)
+        if self._last is not None and np.array_equal(self._last[0], u_np):
+            return self._last[1], self._last[2]
+        (_, _, _, jac_jit), u = self._functions(u_np)
+        r, J = (np.asarray(a) for a in jac_jit(u))
+        self._last = (u_np.copy(), r, J)
+        return r, J
+
+    def predict(self, u):
+        (_, predict, _, _), u = self._functions(u)
+        return np.asarray(predict(self.space.to_params(u)))
+
+    def unstable_rows(self, r) -> list[str]:
+        """Labels of the tests whose residual is not finite (an unstable or NaN run)."""
+        return [self.tests.rows[i].label() for i in np.flatnonzero(~np.isfinite(r))]
 
 
 @dataclasses.dataclass
@@ -376,7 +414,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
                          f"({skipped[0]['why'] if skipped else ''})")
     space = ParameterSpace(free, base, bounds)
     u0 = space.to_unconstrained(start if start is not None else space.base)
-    residuals, predict, res_jit, jac_jit = _compiled(used, model, space)
+    ev = _Evaluator(used, model, space)
 
     fingerprint = _fingerprint(used, model, space, optimizer,
                                {"learning_rate": learning_rate} if optimizer == "adam" else {})
@@ -390,38 +428,79 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
                                     "--resume first")
         saved = _load_state(state_path, fingerprint, optimizer, len(space.free))
 
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=max_iter, desc=f"fit {model.name}/{optimizer}", unit="it",
-                   dynamic_ncols=True)
-
-    def report(it, u, loss, extra=None):
-        if bar is not None:
-            x = space.to_physical(jnp.asarray(u))
-            post = {"loss": f"{loss:.4g}"}
-            post.update({n: f"{float(v):.4g}" for n, v in x.items()})
-            if extra:
-                post.update(extra)
-            bar.n = it
-            bar.set_postfix(post, refresh=True)
-
-    # A cheap model evaluates its trial points with the Jacobian function too: one compilation
-    # instead of two (compiling dominates a surrogate fit); an expensive one keeps the plain
-    # residual for trials (no tangents to carry).
-    trial = (lambda u: jac_jit(u)[0]) if model.cheap else res_jit
+    reporter = _Progress(model, optimizer, max_iter, space, enabled=progress)
+    # Trial points are evaluated with the Jacobian function too (its value is reused when the
+    # step is accepted): one compilation per configuration instead of two, which dominates a
+    # surrogate fit and is a large share of an MPM one, and one evaluation per accepted
+    # iteration; a rejected step costs a Jacobian instead of a forward run.
+    trial = lambda u: ev.residuals_and_jacobian(u)[0]  # noqa: E731
     runner = _run_lm if optimizer == "lm" else _run_optax
     try:
-        state = runner(optimizer, u0, trial, jac_jit, max_iter, state_path, saved, fingerprint,
-                       report, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
+        state = runner(optimizer, u0, trial, ev, max_iter, state_path, saved, fingerprint,
+                       reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
                        gtol=gtol, start_values={n: float(v) for n, v in
                                                 space.to_physical(jnp.asarray(u0)).items()})
     finally:
-        if bar is not None:
-            bar.close()
+        reporter.close()
     u = np.asarray(state["u"], dtype=float)
-    return _summarise(u, state, used, model, space, jac_jit, predict, rcond, skipped,
+    return _summarise(u, state, used, model, space, ev, rcond, skipped,
                       optimizer, time.perf_counter() - t_start)
+
+
+class _Progress:
+    """Per-iteration progress: a tqdm bar for a cheap model; for an expensive one a line per
+    iteration with its time and an estimate of the time left (printed, so that a log of a
+    long MPM fit shows it too)."""
+
+    def __init__(self, model, optimizer, max_iter, space, enabled=True, label=None):
+        self.space, self.max_iter, self.enabled = space, max_iter, enabled
+        self.label = label or f"fit {model.name}/{optimizer}"
+        self.lines = not model.cheap
+        self.bar = None
+        self.t_last = time.perf_counter()
+        self.times: list[float] = []
+        self.started = False
+        if enabled and not self.lines:
+            from tqdm.auto import tqdm
+            self.bar = tqdm(total=max_iter, desc=self.label, unit="it", dynamic_ncols=True)
+
+    def __call__(self, it, u, loss, extra=None):
+        if not self.enabled:
+            return
+        x = self.space.to_physical(jnp.asarray(u))
+        post = {"loss": f"{loss:.4g}"}
+        post.update({n: f"{float(v):.4g}" for n, v in x.items()})
+        if extra:
+            post.update(extra)
+        if self.bar is not None:
+            self.bar.n = it
+            self.bar.set_postfix(post, refresh=True)
+            return
+        now = time.perf_counter()
+        dt, self.t_last = now - self.t_last, now
+        text = " ".join(f"{k} {v}" for k, v in post.items())
+        if not self.started:
+            self.started = True
+            print(f"  {self.label}: iteration {it} ({dt:.0f} s with compilation) {text}",
+                  flush=True)
+            return
+        self.times.append(dt)
+        per_it = float(np.median(self.times))
+        left = per_it * (self.max_iter - it)
+        print(f"  {self.label}: iteration {it}/{self.max_iter} {dt:.0f} s, {text}; "
+              f"≤ {left / 60:.1f} min left at {per_it:.0f} s/iteration (fewer if it converges)",
+              flush=True)
+
+    def warn(self, text):
+        if self.enabled:
+            if self.bar is not None:
+                self.bar.write(text)
+            else:
+                print(text, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _new_state(fingerprint, u0, start_values):
@@ -436,7 +515,7 @@ def _save(state_path, state, callback):
         callback(state["iteration"], np.asarray(state["u"]), state["loss"])
 
 
-def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, report, callback,
+def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=3.0, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
@@ -450,7 +529,11 @@ def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, r
     else:
         state = saved
     u = np.asarray(state["u"], dtype=float)
-    r, J = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+    r, J = ev.residuals_and_jacobian(u)
+    if not np.all(np.isfinite(r)):
+        raise ValueError("at the starting constants these tests go unstable (NaN or CFL > 1): "
+                         + "; ".join(ev.unstable_rows(r)) + ". Start from other constants, or "
+                         "run them with `jaxpen simulate` to see why")
     loss = 0.5 * float(r @ r)
     state["loss"] = loss
     report(state["iteration"], u, loss)
@@ -469,8 +552,11 @@ def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, r
         if big > max_step:
             step = step * (max_step / big)
         u_try = u + step
-        r_try = np.asarray(res_jit(jnp.asarray(u_try)))
-        loss_try = 0.5 * float(r_try @ r_try) if np.all(np.isfinite(r_try)) else math.inf
+        r_try = trial(u_try)
+        unstable = ev.unstable_rows(r_try)
+        loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
+        if unstable:
+            report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
         predicted = -(g @ step + 0.5 * step @ H @ step)
         rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
         accepted = bool(rho > 1e-4)
@@ -478,7 +564,7 @@ def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, r
         if accepted:
             decrease = loss - loss_try
             u = u_try
-            r, J = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+            r, J = ev.residuals_and_jacobian(u)
             loss = 0.5 * float(r @ r)
             state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             state["nu"] = 2.0
@@ -497,7 +583,8 @@ def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, r
         state["u"] = [float(x) for x in u]
         state["loss"] = loss
         state["history"].append({"iteration": state["iteration"], "loss": loss,
-                                 "accepted": accepted, "lam": state["lam"]})
+                                 "accepted": accepted, "lam": state["lam"],
+                                 **({"unstable": unstable} if unstable else {})})
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:
@@ -506,7 +593,7 @@ def _run_lm(_, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, r
     return state
 
 
-def _run_optax(name, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerprint, report,
+def _run_optax(name, u0, trial, ev, max_iter, state_path, saved, fingerprint, report,
                callback, learning_rate, start_values, **__):
     """optax adam / lbfgs on ``½ Σ r²`` with the forward-mode gradient ``Jᵀ r``.
 
@@ -515,13 +602,17 @@ def _run_optax(name, u0, res_jit, jac_jit, max_iter, state_path, saved, fingerpr
     """
     import optax
 
+    # The line search of lbfgs evaluates trial points inside the jitted update: they use the
+    # compilation (for the MPM model: the time step) of the start point.
+    residuals = ev._functions(np.asarray(u0))[0][0]
+
     def loss_fn(u):
-        r = res_jit(u)
+        r = residuals(u)
         return 0.5 * jnp.sum(r * r)
 
     def value_and_grad(u):
-        r, J = jac_jit(u)
-        return 0.5 * jnp.sum(r * r), J.T @ r
+        r, J = ev.residuals_and_jacobian(np.asarray(u))
+        return 0.5 * float(r @ r), jnp.asarray(J.T @ r)
 
     if name == "adam":
         opt = optax.adam(learning_rate)
@@ -596,9 +687,8 @@ def _name_direction(names, v, threshold=0.3):
     return " ".join(parts).lstrip("+"), dominant
 
 
-def _summarise(u, state, tests, model, space, jac_jit, predict, rcond, skipped, optimizer,
-               elapsed):
-    r, J_u = (np.asarray(a) for a in jac_jit(jnp.asarray(u)))
+def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, elapsed):
+    r, J_u = ev.residuals_and_jacobian(u)
     names = list(space.free)
     x = space.to_physical(jnp.asarray(u))
     x = np.array([float(x[n]) for n in names])
@@ -639,7 +729,7 @@ def _summarise(u, state, tests, model, space, jac_jit, predict, rcond, skipped, 
             undetermined.append({"singular_value": None, "relative": None,
                                  "direction": f"{n} (relative standard error > 100 %)",
                                  "constants": [n]})
-    preds = np.asarray(predict(space.to_params(jnp.asarray(u))))
+    preds = ev.predict(u)
 
     def clean(a):
         return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]

@@ -35,6 +35,7 @@ ln(constants), where < 1 means "known to worse than ±100 %"):
 from __future__ import annotations
 
 import abc
+import math
 from typing import Callable
 
 import jax
@@ -46,14 +47,7 @@ from jaxpen.soil import SandParams
 
 from .data import Measurement, TestSet
 
-__all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "make_model", "MODELS",
-           "mpm_available"]
-
-
-def mpm_available() -> bool:
-    """Whether the MPM solver (``jaxpen.simulate``) is installed in this tree."""
-    import jaxpen
-    return hasattr(jaxpen, "simulate") and hasattr(jaxpen, "SimConfig")
+__all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "make_model", "MODELS"]
 
 
 class Model(abc.ABC):
@@ -68,15 +62,22 @@ class Model(abc.ABC):
         """``None`` if the model predicts ``m``, else why not (one line)."""
 
     @abc.abstractmethod
-    def _group_predictor(self, config, quantities, velocities) -> Callable:
+    def _group_predictor(self, config, quantities, velocities, key=None) -> Callable:
         """``params -> values`` for rows sharing ``config = (nose, half_angle_deg, radius)``,
-        with per-row ``quantities`` (tuple of str) and ``velocities`` (m/s, numpy)."""
+        with per-row ``quantities`` (tuple of str) and ``velocities`` (m/s, numpy), compiled
+        for the static ``key`` of :meth:`static_key`."""
+
+    def static_key(self, tests: TestSet, params: SandParams):
+        """What of the compiled model depends on the (concrete) constants, hashable: ``None``
+        for a model whose structure does not (the MPM model's time step does)."""
+        return None
 
     def describe(self) -> dict:
         return {"name": self.name}
 
-    def predictor(self, tests: TestSet) -> Callable[[SandParams], jax.Array]:
-        """``predict(params) -> values`` (shape ``(len(tests),)``, SI) for supported rows.
+    def predictor(self, tests: TestSet, key=None) -> Callable[[SandParams], jax.Array]:
+        """``predict(params) -> values`` (shape ``(len(tests),)``, SI) for supported rows,
+        built for the static ``key`` (:meth:`static_key` of the constants it will see).
 
         Raises:
             ValueError: some row is not supported (drop them first with :meth:`supported`).
@@ -92,8 +93,10 @@ class Model(abc.ABC):
         parts = []
         for config, idx in groups.items():
             rows = [tests.rows[i] for i in idx]
+            # (a model without a static key need not take the argument)
             fn = self._group_predictor(config, tuple(m.quantity for m in rows),
-                                       np.array([m.velocity for m in rows]))
+                                       np.array([m.velocity for m in rows]),
+                                       **({} if key is None else {"key": key}))
             parts.append((np.array(idx), fn))
         n = len(tests)
 
@@ -134,7 +137,7 @@ class AnalyticModel(Model):
                     "force instead")
         return None
 
-    def _group_predictor(self, config, quantities, velocities):
+    def _group_predictor(self, config, quantities, velocities, key=None):
         nose, half_angle, radius = config
         v = jnp.asarray(velocities)
         q = np.asarray(quantities)
@@ -165,7 +168,7 @@ class PistonModel(Model):
             return None
         return "the piston model predicts flat-nose peak forces only; use --model analytic or mpm"
 
-    def _group_predictor(self, config, quantities, velocities):
+    def _group_predictor(self, config, quantities, velocities, key=None):
         _, _, radius = config
         v = jnp.asarray(velocities)
         return lambda params: analytic.piston_shock(v, params).stress * jnp.pi * radius**2
@@ -174,80 +177,142 @@ class PistonModel(Model):
 class MPMModel(Model):
     """Every test run with the MPM solver at constant velocity (the inverse experiment).
 
-    For each nose configuration one static :class:`jaxpen.SimConfig` serves all its velocities
-    (vmapped): duration long enough for the slowest test to travel ``nose.length + 2
-    diameters + 10 %`` (the default quasi-steady window of :mod:`jaxpen.signals`), capped at
-    ``max_duration``; the soil is made deep enough for the fastest.  Peak forces use the filter
-    width ``filter_width`` (s), which must match the measuring bar.
+    Each test runs only as long and as deep as it needs: its duration is the time to travel
+    ``nose.length + 2 diameters`` (the quasi-steady window of :mod:`jaxpen.signals`) plus
+    ``margin`` (10 %), capped at ``max_duration``; the soil is as deep as its own travel plus
+    eight radii.  Velocities of one nose run together (``jax.vmap``) only while the slowest of
+    the batch needs at most ``batch_spread`` times the duration of the fastest, so that a
+    100 m/s test does not make the 400 m/s tests of its nose run four times too long.
+
+    The time step follows the trial constants: it is sized for the fastest wave the trial soil
+    carries (:func:`jaxpen.analytic.max_wave_speed` at the batch's fastest body), rounded up
+    to the next level of a geometric ladder (ratio ``wave_speed_ratio``).  Constants that stay
+    on one level share one compilation; a fit that moves to stiffer sand moves up the ladder
+    (a recompilation) instead of stepping past the CFL limit.  The level depends only on the
+    constants, so an interrupted fit resumes to the same numbers.
+
+    Peak forces use the filter width ``filter_width`` (s), which must match the measuring bar.
 
     Args:
         resolution: cells per nose radius.
         filter_width: Gaussian filter width, s, for peak and quasi-steady forces.
         max_duration: upper bound on the simulated time, s (cost control; a slow test whose
             window is not reached gets the clipped window of ``signals.default_window``).
+        batch_spread: largest ratio of durations within one vmapped batch.
+        wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
         config_overrides: extra ``SimConfig`` fields (e.g. ``container_radius``).
     """
 
     name = "mpm"
     cheap = False
+    margin = 0.1
 
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
-                 max_duration: float = 400e-6, **config_overrides):
-        if not mpm_available():
-            raise ValueError("model 'mpm' needs jaxpen.simulate, which is not available in this "
-                             "installation; use --model analytic or piston")
+                 max_duration: float = 400e-6, batch_spread: float = 1.5,
+                 wave_speed_ratio: float = 1.15, **config_overrides):
         from jaxpen import signals
+        if not batch_spread >= 1.0:
+            raise ValueError(f"batch_spread = {batch_spread!r} must be >= 1")
+        if not wave_speed_ratio > 1.0:
+            raise ValueError(f"wave_speed_ratio = {wave_speed_ratio!r} must be > 1")
         self.resolution = int(resolution)
         self.filter_width = signals.DEFAULT_FILTER_WIDTH if filter_width is None else filter_width
         self.max_duration = float(max_duration)
+        self.batch_spread = float(batch_spread)
+        self.wave_speed_ratio = float(wave_speed_ratio)
         self.config_overrides = dict(config_overrides)
 
     def describe(self):
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
+                "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
         return None
 
-    def config(self, nose_kind, half_angle, radius, velocities):
-        """The static ``SimConfig`` for one nose and a batch of velocities (m/s)."""
+    @staticmethod
+    def nose(nose_kind, half_angle, radius):
+        """The :mod:`jaxpen` nose of a test configuration."""
         import jaxpen
-        nose = {"flat": lambda: jaxpen.FlatNose(radius),
+        return {"flat": lambda: jaxpen.FlatNose(radius),
                 "hemisphere": lambda: jaxpen.Hemisphere(radius),
                 "cone": lambda: jaxpen.Cone(radius, half_angle)}[nose_kind]()
-        travel = 1.1 * (nose.length + 4.0 * radius)
-        duration = min(travel / float(np.min(velocities)), self.max_duration)
+
+    def duration(self, nose, velocity: float) -> float:
+        """Simulated time a test at ``velocity`` (m/s) needs, s."""
+        travel = (1.0 + self.margin) * (nose.length + 4.0 * nose.radius)
+        return min(travel / float(velocity), self.max_duration)
+
+    def batches(self, nose, velocities) -> list[np.ndarray]:
+        """The velocities (m/s) split into vmapped batches of similar duration, fastest
+        first."""
+        order = sorted({float(v) for v in velocities}, reverse=True)
+        out, current = [], []
+        for v in order:
+            if current and self.duration(nose, v) > self.batch_spread * self.duration(
+                    nose, current[0]):
+                out.append(np.array(current))
+                current = []
+            current.append(v)
+        out.append(np.array(current))
+        return out
+
+    def wave_speed_level(self, max_velocity: float, params: SandParams) -> float:
+        """The wave speed (m/s) the time step is sized for: the trial soil's fastest wave
+        rounded up to the ladder ``1000 m/s × wave_speed_ratio^k``."""
+        from jaxpen import analytic
+        c = analytic.max_wave_speed(max_velocity, params)
+        k = math.ceil(math.log(c / 1000.0) / math.log(self.wave_speed_ratio) - 1e-9)
+        return float(1000.0 * self.wave_speed_ratio ** k)
+
+    def static_key(self, tests: TestSet, params: SandParams):
+        """The time-step level of every batch for these (concrete) constants."""
+        v_max = max(m.velocity for m in tests)
+        return self.wave_speed_level(v_max, params)
+
+    def config(self, nose_kind, half_angle, radius, velocities, wave_speed=None):
+        """The static ``SimConfig`` for one nose and a batch of velocities (m/s); the time
+        step is sized for ``wave_speed`` (m/s; ``None``: the paper's sand)."""
+        import jaxpen
+        nose = self.nose(nose_kind, half_angle, radius)
+        duration = self.duration(nose, float(np.min(velocities)))
         v_max = float(np.max(velocities))
         h = radius / self.resolution
         kw = dict(nose=nose, drive=jaxpen.ConstantVelocity(), cells_per_radius=self.resolution,
-                  duration=duration, max_velocity=v_max,
+                  duration=duration, max_velocity=v_max, wave_speed=wave_speed,
                   soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h))
         kw.update(self.config_overrides)
         return jaxpen.SimConfig(**kw)
 
-    def _group_predictor(self, config, quantities, velocities):
+    def _group_predictor(self, config, quantities, velocities, key=None):
         import jaxpen
         from jaxpen import signals
         nose_kind, half_angle, radius = config
-        unique, inverse = np.unique(velocities, return_inverse=True)
-        cfg = self.config(nose_kind, half_angle, radius, unique)
-        v = jnp.asarray(unique)
+        nose = self.nose(nose_kind, half_angle, radius)
         q = np.asarray(quantities)
         width = self.filter_width
+        batches = [(vs, self.config(nose_kind, half_angle, radius, vs, wave_speed=key))
+                   for vs in self.batches(nose, velocities)]
+        unique = np.concatenate([vs for vs, _ in batches])
+        inverse = np.array([int(np.flatnonzero(unique == v)[0]) for v in velocities])
 
         def quantities_of(result):
             peak = signals.peak_force(result, width=width)
             qs = signals.quasi_steady_force(result, width=width)
             cx = signals.quasi_steady_drag_coefficient(result, width=width)
-            return peak, qs, cx
+            return jnp.stack([peak, qs, cx])
 
         def fn(params):
-            results = jax.vmap(lambda vel: jaxpen.simulate(cfg, params, vel))(v)
-            peak, qs, cx = jax.vmap(quantities_of)(results)
-            # an unstable run (NaN or CFL broken) gives NaN: the fit rejects such a step
-            bad = jnp.any(results.unstable, axis=-1)
-            peak, qs, cx = (jnp.where(bad, jnp.nan, x)[inverse] for x in (peak, qs, cx))
+            parts = []
+            for vs, cfg in batches:
+                results = jax.vmap(lambda vel, c=cfg: jaxpen.simulate(c, params, vel))(
+                    jnp.asarray(vs))
+                values = jax.vmap(quantities_of)(results)
+                # An unstable run gives NaN: the fit names the test and rejects the step.
+                bad = jnp.any(results.unstable, axis=-1)
+                parts.append(jnp.where(bad[:, None], jnp.nan, values))
+            peak, qs, cx = jnp.concatenate(parts)[inverse].T
             return jnp.where(q == "peak_force", peak, jnp.where(q == "quasi_steady_force", qs, cx))
 
         return fn
@@ -261,8 +326,6 @@ def make_model(name: str, resolution: int | None = None, **kwargs) -> Model:
     ``"piston"``."""
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; use one of {', '.join(MODELS)}")
-    if name == "mpm":
-        if resolution is not None:
-            kwargs["resolution"] = resolution
-        return MPMModel(**kwargs)
+    if name == "mpm" and resolution is not None:
+        kwargs["resolution"] = resolution
     return MODELS[name](**kwargs)

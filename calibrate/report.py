@@ -26,10 +26,15 @@ def _fmt(x, digits=4):
     return f"{x:.{digits}g}"
 
 
-def summary_table(result: FitResult, start: dict | None = None, true: dict | None = None) -> str:
-    """A plain-text table: constant, (true,) start, fitted, standard error (, error vs true)."""
+def summary_table(result: FitResult, start: dict | None = None, true: dict | None = None,
+                  discretisation: dict | None = None) -> str:
+    """A plain-text table: constant, (true,) start, fitted, statistical standard error, (the
+    discretisation uncertainty of a multi-fidelity fit, see :mod:`calibrate.stages`,) and the
+    error against the truth when known (relative, and in units of the combined
+    uncertainty when there is a discretisation one)."""
     head = ["constant", "unit"] + (["true"] if true else []) + (["start"] if start else []) + [
-        "fitted", "std err"] + (["fit/true-1"] if true else [])
+        "fitted", "stat. err"] + (["discr. err"] if discretisation else []) + (
+        ["fit/true-1"] if true else []) + (["|fit-true|/comb."] if true and discretisation else [])
     rows = []
     for n in result.free:
         row = [n, _UNITS.get(n, "–")]
@@ -37,16 +42,22 @@ def summary_table(result: FitResult, start: dict | None = None, true: dict | Non
             row.append(_fmt(true.get(n)))
         if start:
             row.append(_fmt(start.get(n)))
-        row += [_fmt(result.params[n]), _fmt(result.stderr[n], 2)]
+        stat = result.stderr[n]
+        row += [_fmt(result.params[n]), _fmt(stat, 2)]
+        if discretisation:
+            row.append(_fmt(discretisation.get(n), 2))
         if true:
             row.append(f"{result.params[n] / true[n] - 1:+.2%}" if true.get(n) else "—")
+        if true and discretisation:
+            comb = math.hypot(stat or 0.0, discretisation.get(n) or 0.0)
+            row.append(f"{abs(result.params[n] - true[n]) / comb:.2f}" if comb > 0 else "—")
         rows.append(row)
     widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
     line = lambda r: "  ".join(str(c).rjust(w) for c, w in zip(r, widths))  # noqa: E731
     return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
-def _markdown(result: FitResult, tests: TestSet, start, true, plots) -> str:
+def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None) -> str:
     md = ["# Calibration summary", ""]
     sources = sorted({m.source for m in tests})
     md.append(f"Data: `{tests.path or '<in memory>'}`, {len(tests)} rows used; sources: "
@@ -64,7 +75,20 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots) -> str:
     md += ["## Fitted constants", "", "Standard errors from the linearised covariance "
            "s²(JᵀJ)⁻¹ at the optimum, s² the residual variance (reduced χ²); `stderr_stated` in "
            "result.json trusts the stated uncertainties instead (s² = 1).", "", "```",
-           summary_table(result, start, true), "```", "", "## Correlation", "",
+           summary_table(result, start, true,
+                         staged.discretisation if staged is not None else None), "```", ""]
+    if staged is not None:
+        md += ["## Stages (multi-fidelity)", "", "Each stage starts from the previous answer. "
+               "The discretisation uncertainty is the shift of each constant between the two "
+               "finest resolutions (last two MPM stages).", "",
+               "| stage | iterations | time (s) | reduced χ² | " + " | ".join(result.free) + " |",
+               "|---" * (4 + len(result.free)) + "|"]
+        for st in staged.stages:
+            md.append(f"| {st['name']} | {st['iterations']} | {st['elapsed_s']:.0f} | "
+                      f"{_fmt(st['chi2_reduced'], 3)} | "
+                      + " | ".join(_fmt(st["params"][n]) for n in result.free) + " |")
+        md.append("")
+    md += ["## Correlation", "",
            "| | " + " | ".join(result.free) + " |", "|---" * (len(result.free) + 1) + "|"]
     for n, row in zip(result.free, result.correlation):
         md.append(f"| {n} | " + " | ".join(_fmt(c, 2) for c in row) + " |")
@@ -156,19 +180,22 @@ def _model_curves(result, tests, model, groups, n_grid=30):
 
 def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
                  start: dict | None = None, true: dict | None = None,
-                 plots: bool = True) -> dict:
+                 plots: bool = True, staged=None) -> dict:
     """Write ``result.json``, ``summary.md`` and ``fit_<nose>.png`` into ``out_dir``.
 
     ``tests`` are the rows the fit used (``result.skipped`` lists the others).  ``model``
     (optional) draws smooth model curves across velocity when it is cheap; otherwise the model
-    is drawn at the data velocities.  Returns the JSON dictionary.
+    is drawn at the data velocities.  ``staged``, the :class:`calibrate.StagedFit` whose last
+    stage ``result`` is, adds the stages and the discretisation uncertainty.  Returns the JSON
+    dictionary.
     """
     os.makedirs(out_dir, exist_ok=True)
     used = tests.select([m.line not in {s["line"] for s in result.skipped} for m in tests]) \
         if result.skipped and len(tests) != len(result.residuals) else tests
     paths = _plots(result, used, out_dir, model) if plots else []
     start = result.start if start is None else start
-    out = result.to_json(used, start=start, true=true)
+    out = (staged.to_json(used, start=start, true=true) if staged is not None
+           else result.to_json(used, start=start, true=true))
     out["plots"] = [os.path.basename(p) for p in paths]
     # Units of everything above: constants (dimensionless where not listed), SI measured values.
     out["units"] = {"params": {n: _UNITS.get(n, "1") for n in out.get("params", {})},
@@ -179,7 +206,7 @@ def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
         json.dump(out, fh, indent=1, default=_default)
     os.replace(tmp, os.path.join(out_dir, "result.json"))
     with open(os.path.join(out_dir, "summary.md"), "w") as fh:
-        fh.write(_markdown(result, used, start, true, paths))
+        fh.write(_markdown(result, used, start, true, paths, staged))
     return out
 
 

@@ -14,6 +14,10 @@ The public API; everything else lives in private or topical modules:
   :mod:`jaxpen.plots`.
 """
 
+from ._xla import apply_defaults as _apply_xla_defaults
+
+_apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
+
 from . import analytic, convergence, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import SimConfig

@@ -16,6 +16,8 @@ default ``ImplicitAdjoint``), never from unrolling the iterations.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -31,6 +33,7 @@ __all__ = [
     "uniaxial_stress",
     "uniaxial_deviator",
     "piston_shock",
+    "max_wave_speed",
     "loading_density",
     "quasi_steady_force",
     "cone_drag_coefficient",
@@ -61,9 +64,9 @@ def _deviator_cap(y, params):
     derivative ``dq_cap/dy`` in closed form; and ``p`` (Pa)."""
     rho = params.rho0 * jnp.exp(y)
     p, dp_drho = soil.loading_curve(rho, params)
-    cap = 2.0 / np.sqrt(3.0) * soil.yield_shear_stress(p, params)
+    cap = 2.0 / math.sqrt(3.0) * soil.yield_shear_stress(p, params)
     raw = 2.0 * params.alpha * p + params.cohesion
-    active = (raw > 0) & (raw / np.sqrt(3.0) < params.yield_cap)
+    active = (raw > 0) & (raw / math.sqrt(3.0) < params.yield_cap)
     dcap = jnp.where(active, (4.0 / 3.0) * params.alpha * dp_drho * rho, 0.0)
     return cap, dcap, p
 
@@ -263,6 +266,46 @@ def piston_shock(velocity: ArrayLike, params: SandParams) -> ShockState:
 
 
 _piston_shock_batch = jax.jit(jax.vmap(_piston_shock_scalar, in_axes=(0, None)))
+
+
+def max_wave_speed(max_velocity: float, params: SandParams | None = None) -> float:
+    """The fastest wave in sand struck by a body at up to ``max_velocity`` (m/s), m/s.
+
+    The P-wave of the relief branch just behind a piston shock at ``max_velocity``:
+    ``sqrt(c0² + gamma_c² f'(rho*) + 4G / (3 rho*))`` (unloading bulk slope of
+    :func:`jaxpen.soil.two_segment_unloading` at the turning point, plus shear).  The shock
+    density ``rho*`` is taken without strength, which puts it higher (a bound from above).
+    Every explicit solver of the project sizes its time step with this one function.
+
+    Concrete numbers (NumPy float64), whether JAX runs in float64 or float32, and also when
+    called while tracing.
+
+    Args:
+        max_velocity: body speed, m/s (> 0).
+        params: soil constants (default the paper's sand).
+    """
+    params = SandParams() if params is None else params
+    with jax.ensure_compile_time_eval():
+        rho0 = float(params.rho0)
+        top = float(soil.hugoniot_limit_density(params))
+
+        def residual(rho):  # Rayleigh line of the strength-free shock, increasing in rho
+            p = np.asarray(soil.loading_pressure(jnp.asarray(rho), params), dtype=float)
+            return p * (1.0 / rho0 - 1.0 / rho) - float(max_velocity) ** 2
+
+        lo, hi = rho0, top * (1.0 - 1e-6)
+        for _ in range(3):  # three nested grids: 1e-9 of the density range
+            grid = np.linspace(lo, hi, 1001)
+            g = residual(grid)
+            k = int(np.argmax(g > 0))
+            if k == 0:
+                raise ValueError(f"no shock state below the Hugoniot limit for "
+                                 f"{float(max_velocity):g} m/s; lower the velocity or B")
+            lo, hi = grid[k - 1], grid[k]
+        rho_s = 0.5 * (lo + hi)
+        slope = float(np.asarray(soil.loading_slope(jnp.asarray(rho_s), params)))
+        c0, gamma_c, G = (float(params.c0), float(params.gamma_c), float(params.G))
+    return float(np.sqrt(c0**2 + gamma_c**2 * slope + 4.0 * G / (3.0 * rho_s)))
 
 
 def _loading_residual(rho, args):

@@ -25,6 +25,12 @@ __all__ = ["AbstractNose", "FlatNose", "Hemisphere", "Cone", "Ogive", "Profile"]
 _TAIL_RADII = 1.0e3
 
 
+def _floating(x):
+    """``x`` as a JAX array of its own floating dtype (float32 stays float32; a Python number
+    or an integer array takes the default float)."""
+    return jnp.asarray(x, dtype=jnp.result_type(x, float))
+
+
 def _safe_sqrt(x):
     """``sqrt(x)`` with a finite (zero) gradient at ``x = 0`` (double-where)."""
     pos = x > 0
@@ -49,6 +55,10 @@ def _polyline_sdf_normal(r, zeta, pts_r, pts_z, inside):
     seg_len = np.sqrt(len2)
     # Outward normal of a segment walked from the tip backwards: rotate its direction by -90°.
     snr, snz = -ez / seg_len, er / seg_len
+    # The geometry is NumPy float64: bring it to the queries' dtype (float32 stays float32).
+    dtype = jnp.result_type(r, zeta)
+    ar, az, er, ez, len2, snr, snz = (jnp.asarray(a, dtype) for a in (ar, az, er, ez, len2,
+                                                                     snr, snz))
     pr, pz = r[..., None], zeta[..., None]
     t = jnp.clip(((pr - ar) * er + (pz - az) * ez) / len2, 0.0, 1.0)
     dr, dz = pr - (ar + t * er), pz - (az + t * ez)
@@ -129,7 +139,7 @@ class _PolylineNose(AbstractNose):
         raise NotImplementedError
 
     def sdf_and_normal(self, r, zeta):
-        r, zeta = jnp.broadcast_arrays(jnp.asarray(r, dtype=float), jnp.asarray(zeta, dtype=float))
+        r, zeta = jnp.broadcast_arrays(_floating(r), _floating(zeta))
         pr, pz = self._vertices()
         pr = np.append(pr, self.radius)
         pz = np.append(pz, -(self.length + _TAIL_RADII * self.radius))
@@ -147,8 +157,8 @@ class _PolylineNose(AbstractNose):
         return float(self._generatrix()[2][-2])
 
     def arc_length(self, r_surface, zeta_surface):
-        r, zeta = jnp.broadcast_arrays(jnp.asarray(r_surface, dtype=float),
-                                       jnp.asarray(zeta_surface, dtype=float))
+        r, zeta = jnp.broadcast_arrays(_floating(r_surface),
+                                       _floating(zeta_surface))
         pts_r, pts_z, cum = self._generatrix()
         ar, az = pts_r[:-1], pts_z[:-1]
         er, ez = pts_r[1:] - ar, pts_z[1:] - az
@@ -185,7 +195,7 @@ class FlatNose(_PolylineNose):
         return 0.0
 
     def radius_at(self, x):
-        return jnp.full_like(jnp.asarray(x, dtype=float), self.radius)
+        return jnp.full_like(_floating(x), self.radius)
 
     def _vertices(self):
         return np.array([0.0, self.radius]), np.array([0.0, 0.0])
@@ -204,12 +214,12 @@ class Hemisphere(AbstractNose):
         return self.radius
 
     def radius_at(self, x):
-        x = jnp.clip(jnp.asarray(x, dtype=float), 0.0, self.radius)
+        x = jnp.clip(_floating(x), 0.0, self.radius)
         return _safe_sqrt(x * (2 * self.radius - x))
 
     def sdf_and_normal(self, r, zeta):
         R = self.radius
-        r, zeta = jnp.broadcast_arrays(jnp.asarray(r, dtype=float), jnp.asarray(zeta, dtype=float))
+        r, zeta = jnp.broadcast_arrays(_floating(r), _floating(zeta))
         head = zeta > -R
         dzc = zeta + R
         d = _safe_sqrt(r**2 + dzc**2)
@@ -226,8 +236,8 @@ class Hemisphere(AbstractNose):
 
     def arc_length(self, r_surface, zeta_surface):
         R = self.radius
-        r, zeta = jnp.broadcast_arrays(jnp.asarray(r_surface, dtype=float),
-                                       jnp.asarray(zeta_surface, dtype=float))
+        r, zeta = jnp.broadcast_arrays(_floating(r_surface),
+                                       _floating(zeta_surface))
         head = zeta > -R
         return jnp.where(head, R * jnp.arctan2(jnp.maximum(r, 0.0), zeta + R),
                          0.5 * math.pi * R - (zeta + R))
@@ -257,7 +267,7 @@ class Cone(_PolylineNose):
         return self.radius / math.tan(math.radians(self.half_angle_deg))
 
     def radius_at(self, x):
-        x = jnp.asarray(x, dtype=float)
+        x = _floating(x)
         return jnp.clip(x * math.tan(math.radians(self.half_angle_deg)), 0.0, self.radius)
 
     def _vertices(self):
@@ -290,7 +300,7 @@ class Ogive(_PolylineNose):
 
     def radius_at(self, x):
         s, R, L = self._arc, self.radius, self.length
-        x = jnp.clip(jnp.asarray(x, dtype=float), 0.0, L)
+        x = jnp.clip(_floating(x), 0.0, L)
         return jnp.clip(_safe_sqrt(s**2 - (L - x) ** 2) - (s - R), 0.0, R)
 
     def _vertices(self):
@@ -333,7 +343,7 @@ class Profile(_PolylineNose):
         return self.z[-1]
 
     def radius_at(self, x):
-        return jnp.interp(jnp.asarray(x, dtype=float), np.asarray(self.z), np.asarray(self.r))
+        return jnp.interp(_floating(x), np.asarray(self.z), np.asarray(self.r))
 
     def _vertices(self):
         zs, rs = np.asarray(self.z), np.asarray(self.r)

@@ -130,18 +130,9 @@ class _State(eqx.Module):
 
 @functools.lru_cache(maxsize=64)
 def _max_wave_speed(max_velocity: float) -> float:
-    """Largest wave speed (m/s) expected with the default sand and piston speeds up to
-    ``max_velocity``: the unloading sound speed behind the shock, shear included.  Relief waves
-    are the fastest (``c_u² = c0² + gamma_c² f'(rho*)``)."""
-    from .analytic import piston_shock  # local import: analytic is not needed otherwise
-
-    # concrete numbers even when piston() is called inside someone's jit / jacfwd trace
-    with jax.ensure_compile_time_eval():
-        p = SandParams()
-        rho = float(piston_shock(max_velocity, p).density)
-        slope = float(soil.loading_slope(rho, p))
-    cu2 = float(p.c0) ** 2 + float(p.gamma_c) ** 2 * slope
-    return math.sqrt(cu2 + 4.0 * float(p.G) / (3.0 * rho))
+    """:func:`jaxpen.analytic.max_wave_speed` of the default sand (cached per velocity)."""
+    from .analytic import max_wave_speed  # local import: analytic is not needed otherwise
+    return max_wave_speed(max_velocity, SandParams())
 
 
 def time_step(dx: float, *, cfl: float = 0.5, max_velocity: float = 500.0,

@@ -50,6 +50,10 @@ class SimConfig(eqx.Module):
         dt: fixed time step, s, or ``None`` for the CFL rule (rounded down so that a whole
             number of steps fits an output interval).
         max_velocity: largest body speed that the static CFL estimate covers, m/s.
+        wave_speed: fastest soil wave the CFL step is sized for, m/s; ``None`` (default): that
+            of the paper's sand behind a piston shock at ``max_velocity``
+            (:func:`jaxpen.analytic.max_wave_speed`).  Give it for stiffer soils, e.g.
+            ``analytic.max_wave_speed(max_velocity, params)``.
         cfl: safety factor on the CFL step ``h / (c_max + max_velocity)``.
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
             ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (added to ``p`` in the
@@ -89,6 +93,8 @@ class SimConfig(eqx.Module):
     dt: float | None = eqx.field(static=True, default=None,
                                  converter=lambda x: None if x is None else _static_float(x))
     max_velocity: float = eqx.field(static=True, default=300.0, converter=_static_float)
+    wave_speed: float | None = eqx.field(
+        static=True, default=None, converter=lambda x: None if x is None else _static_float(x))
     cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
     viscosity_linear: float = eqx.field(static=True, default=0.5, converter=_static_float)
     viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
@@ -124,44 +130,18 @@ class SimConfig(eqx.Module):
 # Derived static quantities
 # ----------------------------------------------------------------------------------------------
 
-def uniaxial_shock(velocity: float, params: soil.SandParams | None = None,
-                   strength: bool = True) -> tuple[float, float]:
-    """Exact uniaxial-strain shock for a piston at ``velocity`` (m/s) (numpy).
-
-    Returns ``(rho, sigma)``: shock density (kg/m³) and axial compressive stress (Pa), solving
-    ``sigma(rho) (1/rho0 - 1/rho) = U²`` with ``sigma = p + q`` and ``q`` integrated along the
-    loading path (elastic ``dq = 4/3 G dln rho`` capped at ``2/3 (2 alpha p + b)``); with
-    ``strength=False``, ``sigma = p``.
-    """
-    params = soil.SandParams() if params is None else params
-    rho0 = float(params.rho0)
-    top = 0.999 * float(soil.hugoniot_limit_density(params))
-    rho = np.linspace(rho0, top, 40001)
-    p = np.asarray(soil.loading_pressure(rho, params))
-    sigma = p.copy()
-    if strength:
-        cap = (2.0 / 3.0) * np.maximum(2 * float(params.alpha) * p + float(params.cohesion), 0.0)
-        dq = (4.0 / 3.0) * float(params.G) * np.diff(np.log(rho))
-        q = np.zeros_like(rho)
-        for k in range(1, len(rho)):
-            q[k] = min(q[k - 1] + dq[k - 1], cap[k])
-        sigma = p + q
-    g = sigma * (1.0 / rho0 - 1.0 / rho) - velocity**2
-    k = int(np.argmax(g > 0))
-    if k == 0:
-        raise ValueError(f"no shock state below the Hugoniot limit for velocity {velocity:g} m/s")
-    w = g[k] / (g[k] - g[k - 1])
-    return float(rho[k] - w * (rho[k] - rho[k - 1])), float(sigma[k] - w * (sigma[k] - sigma[k - 1]))
-
-
 def max_wave_speed(config: SimConfig) -> float:
-    """Static estimate of the fastest wave, m/s: the unloading P-wave speed of the default sand
-    just behind a piston shock at ``max_velocity`` (``c_u² + 4G/(3 rho)``).  The shock density
-    is taken without strength (it is then higher: a conservative estimate)."""
-    params = soil.SandParams()
-    rho_s, _ = uniaxial_shock(config.max_velocity, params, strength=False)
-    c = float(soil.sound_speed(rho_s * (1 - 1e-9), rho_s, params))
-    return math.sqrt(c**2 + 4.0 * float(params.G) / (3.0 * rho_s))
+    """The wave speed the time step is sized for, m/s: ``config.wave_speed`` if given, else
+    :func:`jaxpen.analytic.max_wave_speed` of the paper's sand at ``config.max_velocity``."""
+    if config.wave_speed is not None:
+        return config.wave_speed
+    from .analytic import max_wave_speed as bound
+    return _default_wave_speed(config.max_velocity, bound)
+
+
+@functools.lru_cache(maxsize=64)
+def _default_wave_speed(max_velocity, bound):
+    return bound(max_velocity, soil.SandParams())
 
 
 def cfl_time_step(config: SimConfig) -> float:

@@ -493,7 +493,7 @@ def yield_shear_stress(p: ArrayLike, params: SandParams) -> Array:
 
     Written without a square root so that its gradient is finite at ``p = 0``.
     """
-    k = jnp.maximum(2.0 * params.alpha * jnp.asarray(p) + params.cohesion, 0.0) / np.sqrt(3.0)
+    k = jnp.maximum(2.0 * params.alpha * jnp.asarray(p) + params.cohesion, 0.0) / math.sqrt(3.0)
     return jnp.minimum(k, params.yield_cap)
 
 

@@ -305,21 +305,11 @@ def validate_config(config, velocity=None) -> None:
                       "this)", CoarseResolutionWarning, stacklevel=3)
 
 
-def _wave_speed(max_velocity, params) -> float:
-    """Fastest wave (m/s) behind a piston shock at ``max_velocity`` in the soil ``params``: the
-    estimate of :func:`jaxpen.config.max_wave_speed`, for any soil."""
-    from . import soil
-    from .config import uniaxial_shock
-    rho_s, _ = uniaxial_shock(max_velocity, params, strength=False)
-    c = float(soil.sound_speed(rho_s * (1 - 1e-9), rho_s, params))
-    return math.sqrt(c**2 + 4.0 * float(params.G) / (3.0 * rho_s))
-
-
 def _time_step_problem(config, params) -> str | None:
-    """The time step is sized for the paper's sand: refuse a stiffer soil that would break the
-    CFL limit (estimated) before running it."""
-    import jax
-
+    """The time step is sized for one wave speed (the paper's sand unless
+    ``config.wave_speed``): refuse a stiffer soil that would break the CFL limit (estimated)
+    before running it."""
+    from .analytic import max_wave_speed
     from .config import layout
     fields = params.__dataclass_fields__
     leaves = {f: np.asarray(getattr(params, f)) for f in fields}
@@ -327,14 +317,16 @@ def _time_step_problem(config, params) -> str | None:
             float(x) == fields[f].default for f, x in leaves.items()):
         return None
     lay = layout(config)
-    with jax.ensure_compile_time_eval():
-        c = _wave_speed(config.max_velocity, params)
+    c = max_wave_speed(config.max_velocity, params)
     cfl = lay.dt * (c + config.max_velocity) / lay.h
     if cfl <= 1.0:
         return None
+    sized = ("the paper's sand" if config.wave_speed is None
+             else f"waves at {config.wave_speed:.0f} m/s")
     return (f"these soil constants carry waves at ~{c:.0f} m/s, and the time step "
-            f"{lay.dt:.3g} s (sized for the paper's sand) gives an estimated CFL number "
-            f"{cfl:.2f} > 1: the run would go unstable; lower config.cfl to <= "
+            f"{lay.dt:.3g} s (sized for {sized}) gives an estimated CFL number "
+            f"{cfl:.2f} > 1: the run would go unstable; set config.wave_speed >= {c:.0f} "
+            f"(jaxpen.analytic.max_wave_speed), lower config.cfl to <= "
             f"{config.cfl / cfl:.3g} or set config.dt <= {lay.dt / cfl:.3g} s")
 
 

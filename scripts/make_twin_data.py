@@ -1,21 +1,19 @@
-"""Make the synthetic "twin" dataset ``calibrate/data/twin.csv`` (NOT measurements).
+"""Make the synthetic "twin" datasets of ``calibrate/data`` (NOT measurements).
 
-The source paper shows its measurements only as figures, so the calibration ships with a twin
-experiment: the forward model run with the paper's constants (``SandParams()``), multiplicative
-Gaussian noise of ``--noise`` (default 4 %) from a fixed seed, the uncertainty column set to the
-same relative level.  Tests: flat, hemisphere and cones of half-angle 30° and 50° (R = 1 cm) at
-100–400 m/s.  Every row's ``source`` says ``synthetic-<model>-twin``.
+The source paper shows its measurements only as figures, so the calibration ships with twin
+experiments: the forward model run with the paper's constants (``SandParams()``),
+multiplicative Gaussian noise of ``--noise`` (default 4 %) from a fixed seed, the uncertainty
+column set to the same relative level.  Every row's ``source`` says ``synthetic-<model>-twin``.
 
-    python scripts/make_twin_data.py                    # MPM at --resolution 8 -> twin.csv
-                                                        # (the shipped twin.csv: --resolution 6, 816 s)
-    python scripts/make_twin_data.py --model analytic   # surrogate -> twin_analytic.csv
+    python scripts/make_twin_data.py --resolution 16   # MPM -> twin.csv (the demo's data)
+    python scripts/make_twin_data.py --model analytic  # surrogate -> twin_analytic.csv
 
-``twin.csv`` (MPM) is the twin experiment of the full model; ``twin_analytic.csv`` is the
-self-consistent twin of the analytic surrogate (what the fast demo and tests fit).
-
-The MPM twin uses a finer resolution than the demo fit (default 8 vs 4 cells per radius), so
-that the demo does not fit its own discretisation exactly.  The analytic twin has no hemisphere
-peak force (no analytic relation for it).
+``twin.csv`` (MPM, the data of ``make demo``): flat, hemisphere and 30° cone (R = 1 cm) at
+200, 300 and 400 m/s, peak and quasi-steady force (the cone: peak force and drag
+coefficient), made at 16 cells per radius — finer than the demo fits at (4 and 6), so that the
+demo does not fit its own discretisation.  ``twin_analytic.csv``: the self-consistent twin of
+the analytic surrogate (flat, hemisphere, 30°/50° cones at 100–400 m/s; no hemisphere peak
+force, for which there is no analytic relation).
 """
 
 from __future__ import annotations
@@ -34,7 +32,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from calibrate.data import Measurement, TestSet  # noqa: E402
-from calibrate.model import make_model, mpm_available  # noqa: E402
+from calibrate.model import make_model  # noqa: E402
 from jaxpen import SandParams  # noqa: E402
 
 VELOCITIES = (100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0)
@@ -42,12 +40,15 @@ TESTS = (("flat", 0.0, ("peak_force", "quasi_steady_force")),
          ("hemisphere", 0.0, ("peak_force", "quasi_steady_force")),
          ("cone", 30.0, ("peak_force", "drag_coefficient")),
          ("cone", 50.0, ("peak_force", "drag_coefficient")))
+#: the MPM twin (the demo's data): three noses at three velocities
+MPM_VELOCITIES = (200.0, 300.0, 400.0)
+MPM_TESTS = TESTS[:3]
 RADIUS = 0.01
 
 
-def conditions(velocities=VELOCITIES):
+def conditions(velocities=VELOCITIES, tests=TESTS):
     return [Measurement(nose, half, RADIUS, v, q, 1.0, 1.0, "grid")
-            for nose, half, quantities in TESTS for v in velocities for q in quantities]
+            for nose, half, quantities in tests for v in velocities for q in quantities]
 
 
 def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITIES,
@@ -60,7 +61,8 @@ def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITI
         rel_uncertainty = noise if noise > 0 else 0.04
     params = SandParams() if params is None else params
     model = make_model(model_name, resolution=resolution if model_name == "mpm" else None)
-    rows = [m for m in conditions(velocities) if model.unsupported(m) is None]
+    rows = [m for m in (conditions(MPM_VELOCITIES, MPM_TESTS) if model_name == "mpm" else
+                        conditions(velocities)) if model.unsupported(m) is None]
     clean = np.asarray(model.predictor(TestSet(tuple(rows)))(params))
     rng = np.random.default_rng(seed)
     noisy = clean * (1.0 + noise * rng.standard_normal(clean.shape))
@@ -76,15 +78,14 @@ def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITI
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", choices=("mpm", "analytic"), default=None,
-                   help="default: mpm if jaxpen.simulate is available, else analytic")
-    p.add_argument("--resolution", type=int, default=8, help="MPM cells per radius (default 8)")
+    p.add_argument("--model", choices=("mpm", "analytic"), default="mpm")
+    p.add_argument("--resolution", type=int, default=16, help="MPM cells per radius (default 16)")
     p.add_argument("--noise", type=float, default=0.04, help="relative noise (default 0.04)")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--out", default=None,
                    help="default calibrate/data/twin.csv (mpm) or twin_analytic.csv (analytic)")
     a = p.parse_args(argv)
-    name = a.model or ("mpm" if mpm_available() else "analytic")
+    name = a.model
     if a.out is None:
         a.out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "calibrate", "data",
                              "twin.csv" if name == "mpm" else "twin_analytic.csv")

@@ -192,7 +192,6 @@ def test_analytic_twin_bundled_noisy_data():
     assert 0.5 < r.chi2_reduced < 2.0
 
 
-@pytest.mark.skipif(not calibrate.mpm_available(), reason="jaxpen.simulate not available")
 def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     model = calibrate.make_model("mpm", resolution=2, max_duration=40e-6)
     rows = tuple(Measurement("flat", 0.0, 0.01, v, q, 1.0, 1.0, "grid")

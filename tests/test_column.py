@@ -188,8 +188,9 @@ def test_spherical_cavity_expansion():
     # divergent flow: the cavity pressure stays below the planar plateau
     assert float(column.plateau_mean(r, PLATEAU_START)) < float(
         column.plateau_mean(_sweep(50), PLATEAU_START)[1])
+    # (with the default factor 0.5 this case peaks at a Courant number of 0.99; 0.7 breaks it)
     with pytest.warns(RuntimeWarning, match="CFL"):
-        column.piston(276.0, P, cells=50, geometry="spherical", inner_radius=0.01)
+        column.piston(276.0, P, cells=50, geometry="spherical", inner_radius=0.01, cfl=0.7)
 
 
 def test_input_validation():

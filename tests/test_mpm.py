@@ -20,12 +20,8 @@ TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,
 
 
 def _exact_piston_stress(velocity):
-    try:
-        from jaxpen.analytic import piston_shock
-        return float(piston_shock(velocity, PARAMS).stress)
-    except (ImportError, AttributeError):
-        from jaxpen.config import uniaxial_shock
-        return uniaxial_shock(velocity, PARAMS)[1]
+    from jaxpen.analytic import piston_shock
+    return float(piston_shock(velocity, PARAMS).stress)
 
 
 def test_piston_plateau_matches_exact_shock():

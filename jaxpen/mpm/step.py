@@ -171,24 +171,24 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         signs += [-1.0, 1.0]
     nodal = jnp.stack(fields, axis=-1).reshape(lay.rows, lay.cols, len(fields))
     g = g2p(lay, base, nodal, jnp.asarray(signs, dtype))
-    g_vr, g_vz = g[..., 0], g[..., 1]
-    sum2 = lambda a: jnp.sum(a, axis=(1, 2))  # noqa: E731
-    v_pic = jnp.stack([sum2(w * g_vr), sum2(w * g_vz)], axis=-1)
-    L = jnp.stack([
-        jnp.stack([sum2(g_vr * dNr), sum2(g_vr * dNz)], -1),
-        jnp.stack([sum2(g_vz * dNr), sum2(g_vz * dNz)], -1),
-    ], axis=-2)
+    # Every particle quantity read from the grid is a weighted sum over the 3 x 3 stencil:
+    # form them all in ONE reduction (kernels x fields) instead of a reduction per sum.
+    kernels = [w, dNr, dNz]
+    if config.apic:
+        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
+        kernels += [w * dxr, w * dxz]
+    n_p = w.shape[0]
+    K = jnp.stack(kernels, axis=-1).reshape(n_p, 9, -1, 1)
+    sums = jnp.sum(K * g.reshape(n_p, 9, 1, -1), axis=1)  # (N, kernel, field)
+    v_pic = sums[:, 0, :2]
+    L = jnp.swapaxes(sums[:, 1:3, :2], 1, 2)  # L[i, j] = d v_i / d x_j
     hoop = v_pic[:, 0] / P.x[:, 0]
     if config.apic:
         kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
-        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
-        C_new = kinv * jnp.stack([
-            jnp.stack([sum2(w * g_vr * dxr), sum2(w * g_vr * dxz)], -1),
-            jnp.stack([sum2(w * g_vz * dxr), sum2(w * g_vz * dxz)], -1),
-        ], axis=-2)
+        C_new = kinv * jnp.swapaxes(sums[:, 3:5, :2], 1, 2)
         v_new = v_pic
     else:
-        dv = v_pic - jnp.stack([sum2(w * g[..., 2]), sum2(w * g[..., 3])], axis=-1)
+        dv = v_pic - sums[:, 0, 2:4]
         v_new = config.flip * (P.v + dv) + (1.0 - config.flip) * v_pic
         C_new = P.C
     x_new = P.x + dt * v_pic

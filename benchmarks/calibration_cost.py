@@ -1,0 +1,127 @@
+"""What an MPM calibration of the demo's data costs, and what those data determine (not a test).
+
+For the bundled twin data (``calibrate/data/twin.csv``: flat, hemisphere, 30° cone at 200, 300,
+400 m/s) at each ``--resolutions`` value:
+
+* the MPM model's plan: batches (velocities run together), durations, steps, time-step level;
+* the cost of one residual evaluation (every test, forward) and of one Levenberg–Marquardt
+  iteration (residuals + Jacobian, ``jax.jacfwd`` over the free constants), each first call
+  (compilation included) and a repeat;
+* ``--identify``: the singular values of the Jacobian of the normalised residuals with respect
+  to ln(constants) for all six constants M, n, A, B, G, alpha (below 1: that combination is
+  known to worse than ±100 % with the data's stated uncertainties), which is how the demo's
+  free constants were chosen.
+
+And, in the same process, the reference forward run of ``solver_benchmark.py`` (flat, 276 m/s,
+10 cells/R, 150 µs), so that every time is also given as a multiple of it::
+
+    .venv/bin/python benchmarks/calibration_cost.py --resolutions 4,6
+    .venv/bin/python benchmarks/calibration_cost.py --resolutions 4 --identify
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import calibrate  # noqa: E402
+import jaxpen  # noqa: E402
+from calibrate.fit import ParameterSpace, _compiled  # noqa: E402
+from jaxpen.config import layout  # noqa: E402
+
+ALL = ("M", "n", "A", "B", "G", "alpha")
+
+
+def _time(fn, repeats=1):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        walls.append(time.perf_counter() - t)
+    return first, (statistics.median(walls) if walls else first), out
+
+
+def reference_forward():
+    cfg = jaxpen.SimConfig()
+    run = lambda: jaxpen.simulate(cfg, jaxpen.SandParams(), 276.0).force  # noqa: E731
+    first, wall, _ = _time(run, 2)
+    return wall
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--resolutions", default="4,6")
+    ap.add_argument("--free", default="A,B,alpha")
+    ap.add_argument("--identify", action="store_true", help="singular values for all six")
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
+    a = ap.parse_args()
+    tests = calibrate.load_tests(a.data)
+    params = jaxpen.SandParams()
+    free = tuple(a.free.split(","))
+    print(f"device {jax.devices()[0]}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    t_ref = None
+    if not a.no_reference:
+        t_ref = reference_forward()
+        print(f"reference forward (flat, 276 m/s, 10 cells/R, 150 µs): {t_ref:.2f} s")
+    ratio = (lambda t: f" = {t / t_ref:.1f} × reference") if t_ref else (lambda t: "")
+    for res in (int(c) for c in a.resolutions.split(",")):
+        model = calibrate.MPMModel(resolution=res)
+        key = model.static_key(tests, params)
+        print(f"\n{res} cells/R: time step sized for waves at {key:.0f} m/s")
+        groups = {}
+        for m in tests:
+            groups.setdefault(m.configuration, set()).add(m.velocity)
+        for (nose, half, radius), vs in groups.items():
+            for b in model.batches(model.nose(nose, half, radius), vs):
+                cfg = model.config(nose, half, radius, b, wave_speed=key)
+                lay = layout(cfg)
+                print(f"  {nose:10s} {', '.join(f'{v:.0f}' for v in b):>13} m/s: "
+                      f"{cfg.duration * 1e6:5.0f} µs, {lay.n_out * lay.steps_per_output} steps, "
+                      f"{lay.particles.shape[0]} particles, soil {cfg.soil_depth / radius:.1f} R")
+        space = ParameterSpace(free)
+        _, _, res_jit, jac_jit = _compiled(tests, model, space, key)
+        u = jnp.asarray(space.to_unconstrained(params))
+        f1, fw, _ = _time(lambda: res_jit(u), a.repeats)
+        print(f"  residuals (every test, forward): first {f1:.1f} s, then {fw:.1f} s{ratio(fw)}")
+        j1, jw, _ = _time(lambda: jac_jit(u), a.repeats)
+        print(f"  one LM iteration (residuals + jacfwd over {','.join(free)}): first "
+              f"{j1:.1f} s, then {jw:.1f} s{ratio(jw)}; {jw / fw:.2f} × the forward")
+        if a.identify:
+            space6 = ParameterSpace(ALL)
+            _, _, _, jac6 = _compiled(tests, model, space6, key)
+            u6 = jnp.asarray(space6.to_unconstrained(params))
+            t = time.perf_counter()
+            _, J = jac6(u6)
+            J = np.asarray(J) / space6.dx_du(np.asarray(u6))[None, :] * np.array(
+                [float(getattr(params, n)) for n in ALL])[None, :]
+            S, V = np.linalg.svd(J, full_matrices=False)[1:]
+            print(f"  identifiability ({time.perf_counter() - t:.0f} s): singular values of "
+                  "d(residual)/d ln(constant), all six:")
+            for s, v in zip(S, V):
+                comp = " ".join(f"{v[i]:+.2f} {ALL[i]}" for i in np.argsort(-np.abs(v))
+                                if abs(v[i]) >= 0.3)
+                print(f"    {s:9.3g}  {comp}")
+            for i, n in enumerate(ALL):
+                print(f"    |dr/dln {n}| = {np.linalg.norm(J[:, i]):.3g}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""Multi-fidelity calibration: a chain of fits, each started from the previous answer, with the
+discretisation uncertainty of the constants measured from the last two resolutions.
+
+A typical chain is the analytic surrogate (seconds; a starting point near the answer), then
+the MPM model at a coarse resolution, then at the working resolution::
+
+    stages = [Stage(AnalyticModel()), Stage(MPMModel(resolution=4)),
+              Stage(MPMModel(resolution=6))]
+    staged = fit_stages(tests, stages, free=("A", "B", "alpha"), state_dir="out/fit")
+
+A constant fitted with a discretised model carries two uncertainties: the *statistical* one of
+the data (the linearised standard error of the last stage), and the *discretisation* one of
+the model, which does not shrink with more data.  The latter is the shift of the fitted value
+between the two finest resolutions of the chain, ``|x(N2) - x(N1)|``; it tells whether the
+resolution was enough.  How it relates to the error left at ``N2``: the forces of this solver
+converge at first order (``benchmarks/README.md``), so to leading order the fitted constants
+do too, ``x(N) = x_inf - C/N``.  The shift is then ``C (1/N1 - 1/N2)``, the error left at
+``N2`` times ``N2/N1 - 1``: equal to it for ``N2 = 2 N1``, half of it for the pair 4, 6.
+Against data made by the solver itself at ``N_data`` (a twin experiment), the error left is
+``C (1/N2 - 1/N_data)``: for 4, 6 against 16 the shift is 0.8 of it.  The two uncertainties are
+combined in quadrature; :attr:`StagedFit.extrapolated` gives the first-order Richardson value
+of the constants, ``x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)``, for comparison.
+
+Every stage saves its state in its own folder ``<state_dir>/stage<k>-<model>`` after every
+iteration, and ``<state_dir>/stages.json`` records the finished stages: ``resume=True`` skips
+those and continues the interrupted one where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Sequence
+
+from jaxpen.soil import SandParams
+
+from .data import TestSet
+from .fit import DEFAULT_FREE, FitResult, StateMismatch, _write_json_atomic, fit
+from .model import Model
+
+__all__ = ["Stage", "StagedFit", "fit_stages"]
+
+STAGES_FILE = "stages.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One fit of a chain: its model and its iteration budget."""
+
+    model: Model
+    max_iter: int = 20
+
+    @property
+    def name(self) -> str:
+        res = getattr(self.model, "resolution", None)
+        return self.model.name + (f"{res}" if res is not None else "")
+
+
+@dataclasses.dataclass
+class StagedFit:
+    """Outcome of :func:`fit_stages` (physical units).
+
+    Attributes:
+        stages: per stage ``{"name", "model", "params", "stderr", "iterations", "message",
+            "elapsed_s", "chi2_reduced"}`` in order.
+        final: the :class:`FitResult` of the last stage.
+        discretisation: ``{name: |x_last - x_previous|}`` between the last two stages that use
+            the same model at different resolutions (``None`` with only one such stage).
+        combined: ``{name: sqrt(stderr² + discretisation²)}``.
+        extrapolated: ``{name: x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)}``, the first-order
+            Richardson value of each constant from the same two stages (``None`` without them,
+            or when the models carry no ``resolution``).
+    """
+
+    stages: list
+    final: FitResult
+    discretisation: dict | None
+    combined: dict
+    elapsed_s: float
+    extrapolated: dict | None = None
+
+    @property
+    def params(self) -> dict:
+        return self.final.params
+
+    def to_json(self, tests: TestSet | None = None, start: dict | None = None,
+                true: dict | None = None) -> dict:
+        out = self.final.to_json(tests, start=start, true=true)
+        out["stages"] = self.stages
+        out["discretisation_uncertainty"] = self.discretisation
+        out["combined_uncertainty"] = self.combined
+        out["richardson_extrapolated"] = self.extrapolated
+        out["elapsed_total_s"] = self.elapsed_s
+        return out
+
+
+def _summary(stage: Stage, result: FitResult) -> dict:
+    return {"name": stage.name, "model": result.model, "params": result.params,
+            "stderr": result.stderr, "iterations": result.iterations,
+            "message": result.message, "elapsed_s": result.elapsed_s,
+            "chi2_reduced": result.chi2_reduced}
+
+
+def _fingerprint(tests, stages, free, base):
+    return {"data": tests.fingerprint(), "stages": [s.model.describe() for s in stages],
+            "max_iter": [s.max_iter for s in stages], "free": list(free),
+            "base": {f: float(getattr(base, f)) for f in base.__dataclass_fields__}}
+
+
+def _load_record(path, fingerprint) -> list:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            record = json.load(fh)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise StateMismatch(f"cannot read {path} ({type(err).__name__}); run without --resume "
+                            "to start over") from None
+    if not isinstance(record, dict) or record.get("fingerprint") != json.loads(
+            json.dumps(fingerprint)) or not isinstance(record.get("done"), list):
+        raise StateMismatch(f"{path} belongs to another chain of fits (different data, stages "
+                            "or constants); use another --out, or run without --resume")
+    return record["done"]
+
+
+def _finest_pair(stages: list):
+    """The last two stages with the same model name (the two finest resolutions), or None."""
+    stages = [s for s in stages if not s.get("skipped")]
+    last = stages[-1]
+    kind = last["model"].get("name")
+    same = [s for s in stages[:-1] if s["model"].get("name") == kind
+            and s["model"] != last["model"]]
+    return (same[-1], last) if same else None
+
+
+def discretisation_shift(stages: list) -> dict | None:
+    """``{name: |x_last - x_prev|}`` over the two finest resolutions of the chain, else
+    ``None``."""
+    pair = _finest_pair(stages)
+    if pair is None:
+        return None
+    prev, last = pair
+    return {n: abs(float(last["params"][n]) - float(prev["params"][n])) for n in last["params"]}
+
+
+def richardson_constants(stages: list) -> dict | None:
+    """First-order Richardson value of each constant from the two finest resolutions."""
+    pair = _finest_pair(stages)
+    if pair is None:
+        return None
+    (prev, last) = pair
+    n1, n2 = prev["model"].get("resolution"), last["model"].get("resolution")
+    if not (isinstance(n1, (int, float)) and isinstance(n2, (int, float)) and n2 != n1):
+        return None
+    return {n: float(last["params"][n]) + (float(last["params"][n]) - float(prev["params"][n]))
+            * n1 / (n2 - n1) for n in last["params"]}
+
+
+def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DEFAULT_FREE,
+               start: dict | None = None, base: SandParams | None = None,
+               state_dir: str | None = None, resume: bool = False, progress: bool = True,
+               **fit_kwargs) -> StagedFit:
+    """Run ``stages`` in order, each from the previous stage's fitted constants.
+
+    Args:
+        tests: the data.
+        stages: the chain, coarse to fine (at least one).
+        free: fitted constants (the same in every stage).
+        start: starting values of the first stage.
+        base: the soil of the constants held fixed.
+        state_dir: folder of the stage folders and ``stages.json`` (``None``: nothing saved).
+        resume: skip the stages recorded as finished and resume the interrupted one.
+        progress: per-iteration progress of every stage.
+        fit_kwargs: passed to :func:`calibrate.fit` (``optimizer``, tolerances, ...).
+
+    Returns:
+        A :class:`StagedFit`.
+    """
+    if not stages:
+        raise ValueError("give at least one stage")
+    t0 = time.perf_counter()
+    base = SandParams() if base is None else base
+    fingerprint = _fingerprint(tests, stages, free, base)
+    record_path = os.path.join(state_dir, STAGES_FILE) if state_dir else None
+    done: list = []
+    if resume:
+        if record_path and os.path.exists(record_path):
+            done = _load_record(record_path, fingerprint)
+        elif not state_dir:
+            raise FileNotFoundError("resume needs a state_dir")
+    if state_dir:
+        os.makedirs(state_dir, exist_ok=True)
+    current = dict(start or {})
+    final = None
+    summaries = list(done)
+    for k, stage in enumerate(stages):
+        if k < len(done):
+            current = dict(done[k]["params"])
+            continue
+        if not stage.model.supported(tests).any():
+            if progress:
+                print(f"stage {k + 1}/{len(stages)}: {stage.name} skipped (it predicts none of "
+                      "these rows)", flush=True)
+            summaries.append({"name": stage.name, "model": stage.model.describe(),
+                              "skipped": True, "params": dict(current), "stderr": {},
+                              "iterations": 0, "message": "skipped: no row it can predict",
+                              "elapsed_s": 0.0, "chi2_reduced": float("nan")})
+            if record_path:
+                _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
+            continue
+        sub = os.path.join(state_dir, f"stage{k + 1}-{stage.name}") if state_dir else None
+        resume_here = resume and sub is not None and os.path.exists(os.path.join(sub, "fit_state.json"))
+        if progress:
+            print(f"stage {k + 1}/{len(stages)}: {stage.name} from "
+                  + ", ".join(f"{n}={float(current.get(n, getattr(base, n))):.4g}" for n in free),
+                  flush=True)
+        result = fit(tests, stage.model, free=free, start=current or None, base=base,
+                     max_iter=stage.max_iter, state_dir=sub, resume=resume_here,
+                     progress=progress, **fit_kwargs)
+        summaries.append(_summary(stage, result))
+        current = dict(result.params)
+        final = result
+        if record_path:
+            _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
+    if final is None:
+        # Every stage had finished before: summarise the last one again from its saved state.
+        k = len(stages) - 1
+        sub = os.path.join(state_dir, f"stage{k + 1}-{stages[-1].name}")
+        prev = summaries[-2]["params"] if len(summaries) > 1 else start
+        final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
+                    max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
+                    progress=False, **fit_kwargs)
+    disc = discretisation_shift(summaries)
+    combined = {}
+    for n in final.params:
+        s = final.stderr.get(n)
+        d = disc.get(n) if disc else 0.0
+        combined[n] = None if s is None else math.hypot(s, d or 0.0)
+    return StagedFit(stages=summaries, final=final, discretisation=disc, combined=combined,
+                     elapsed_s=time.perf_counter() - t0,
+                     extrapolated=richardson_constants(summaries))

@@ -1,0 +1,227 @@
+"""The MPM model's per-test plan (durations, batches, time step from the trial constants),
+unstable tests named, and the multi-fidelity chain (discretisation uncertainty, resume)."""
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibrate
+import jaxpen
+from calibrate.data import Measurement, TestSet
+from calibrate.fit import ParameterSpace, _Evaluator
+from calibrate.model import Model
+from jaxpen import SandParams, analytic
+from jaxpen.config import layout
+
+R = 0.01
+
+
+# ---- the MPM model's plan ------------------------------------------------------------------
+
+def test_each_velocity_runs_only_as_long_as_it_needs():
+    model = calibrate.MPMModel(resolution=4)
+    nose = jaxpen.FlatNose(R)
+    d = {v: model.duration(nose, v) for v in (100.0, 150.0, 400.0, 600.0)}
+    # the window ends after nose length + 2 diameters of travel; 10 % margin
+    assert d[400.0] == pytest.approx(1.1 * 4 * R / 400.0)
+    assert d[150.0] == pytest.approx(4 * d[600.0])
+    assert d[100.0] == model.max_duration  # capped
+    batches = model.batches(nose, [100.0, 200.0, 400.0, 390.0])
+    # fastest first; a batch never runs more than batch_spread × its fastest member's time
+    assert [list(b) for b in batches] == [[400.0, 390.0], [200.0], [100.0]]
+    for b in batches:
+        assert model.duration(nose, b.min()) <= model.batch_spread * model.duration(nose, b.max())
+    cfg = model.config("flat", 0.0, R, batches[0])
+    assert cfg.duration == pytest.approx(d[400.0] * 400.0 / 390.0)
+    assert cfg.max_velocity == 400.0
+    # the soil is as deep as the batch's own travel needs (4.4 R + 8 R + 4 cells), not the
+    # 400 m/s body's travel over the 100 m/s test's duration (16 R + 8 R)
+    for b in batches:
+        assert model.config("flat", 0.0, R, b).soil_depth <= 14.0 * R
+    assert calibrate.MPMModel(resolution=4, batch_spread=5.0).batches(
+        nose, [100.0, 400.0])[0].size == 2
+
+
+def test_time_step_follows_the_trial_constants():
+    model = calibrate.MPMModel(resolution=4)
+    soft, stiff = SandParams(), SandParams(A=1500.0)
+    c_soft = analytic.max_wave_speed(400.0, soft)
+    c_stiff = analytic.max_wave_speed(400.0, stiff)
+    assert c_stiff > 1.4 * c_soft
+    level_soft = model.wave_speed_level(400.0, soft)
+    level_stiff = model.wave_speed_level(400.0, stiff)
+    assert c_soft <= level_soft < c_soft * model.wave_speed_ratio
+    assert c_stiff <= level_stiff
+    # nearby constants share a level (one compilation)
+    assert model.wave_speed_level(400.0, SandParams(A=501.0)) == level_soft
+    dt = {c: layout(model.config("flat", 0.0, R, np.array([400.0]), wave_speed=c)).dt
+          for c in (level_soft, level_stiff)}
+    assert dt[level_stiff] < dt[level_soft]
+    # a run with the stiff soil is refused when the step is sized for the soft one, and
+    # accepted when sized for its own level
+    cfg_soft = model.config("flat", 0.0, R, np.array([400.0]), wave_speed=level_soft)
+    with pytest.raises(ValueError, match="wave_speed"):
+        jaxpen.simulate(eqx_replace(cfg_soft, duration=2e-6), SandParams(A=4000.0), 400.0)
+    cfg_own = model.config("flat", 0.0, R, np.array([400.0]),
+                           wave_speed=model.wave_speed_level(400.0, SandParams(A=4000.0)))
+    res = jaxpen.simulate(eqx_replace(cfg_own, duration=2e-6, soil_depth=0.05,
+                                      container_radius=0.02), SandParams(A=4000.0), 400.0)
+    assert not bool(res.unstable.any())
+
+
+def eqx_replace(cfg, **kw):
+    import dataclasses
+    return dataclasses.replace(cfg, **kw)
+
+
+def test_one_wave_speed_bound_for_every_solver():
+    from jaxpen import column
+    from jaxpen.config import max_wave_speed
+    c = analytic.max_wave_speed(300.0)
+    assert max_wave_speed(jaxpen.SimConfig(max_velocity=300.0)) == c
+    assert column._max_wave_speed(300.0) == c
+    assert max_wave_speed(jaxpen.SimConfig(wave_speed=5000.0)) == 5000.0
+    # the unloading P-wave just behind the strength-free shock
+    p = SandParams()
+    rho = float(analytic.piston_shock(300.0, p.replace(alpha=0.0, cohesion=0.0,
+                                                       G=1e-6)).density)
+    slope = float(jaxpen.soil.loading_slope(rho, p))
+    expect = math.sqrt(float(p.c0) ** 2 + float(p.gamma_c) ** 2 * slope + 4 * float(p.G) / (3 * rho))
+    assert c == pytest.approx(expect, rel=1e-4)
+
+
+# ---- unstable tests are named ----------------------------------------------------------------
+
+class Blows(Model):
+    """Force ∝ A; a NaN (an "unstable run") for the 300 m/s test once A > 600."""
+
+    name = "blows"
+
+    def unsupported(self, m):
+        return None
+
+    def _group_predictor(self, config, quantities, velocities):
+        v = jnp.asarray(velocities)
+
+        def fn(p):
+            f = p.A * v * 100.0
+            return jnp.where((v == 300.0) & (p.A > 600.0), jnp.nan, f)
+
+        return fn
+
+
+def _rows(values, velocities=(200.0, 300.0)):
+    return TestSet(tuple(Measurement("flat", 0.0, R, v, "peak_force", float(y), 0.01 * float(y),
+                                     "synthetic") for v, y in zip(velocities, values)))
+
+
+def test_unstable_tests_are_named():
+    tests = _rows([700.0 * 200 * 100, 700.0 * 300 * 100])
+    ev = _Evaluator(tests, Blows(), ParameterSpace(["A"]))
+    r = ev.residuals(np.array([math.log(700.0 / 500.0)]))
+    assert ev.unstable_rows(r) == [tests.rows[1].label()]
+    with pytest.raises(ValueError, match="unstable.*300"):
+        calibrate.fit(tests, Blows(), free=["A"], start={"A": 700.0}, progress=False)
+    # a fit that wanders into the unstable region rejects those steps and says which test
+    res = calibrate.fit(tests, Blows(), free=["A"], start={"A": 400.0}, progress=False,
+                        max_iter=15)
+    flagged = [h for h in res.history if h.get("unstable")]
+    assert flagged and all(h["unstable"] == [tests.rows[1].label()] for h in flagged)
+    assert all(not h["accepted"] for h in flagged)
+    assert res.params["A"] <= 600.0
+
+
+# ---- the multi-fidelity chain ----------------------------------------------------------------
+
+class Discretised(Model):
+    """A model with a first-order discretisation error: force = A v (1 + 0.4/N) at "N cells"."""
+
+    name = "discretised"
+
+    def __init__(self, resolution):
+        self.resolution = resolution
+
+    def describe(self):
+        return {"name": self.name, "resolution": self.resolution}
+
+    def unsupported(self, m):
+        return None
+
+    def _group_predictor(self, config, quantities, velocities):
+        v = jnp.asarray(velocities)
+        k = 1.0 + 0.4 / self.resolution
+        return lambda p: p.A * v * k * (1.0 + 0.1 * p.alpha * v / 300.0)
+
+
+def _chain():
+    return [calibrate.Stage(Discretised(4), max_iter=30), calibrate.Stage(Discretised(8), max_iter=30)]
+
+
+def _data():
+    v = np.array([100.0, 200.0, 300.0, 400.0])
+    # "measured" = the converged model (N -> infinity) with A = 500, alpha = 0.6
+    y = 500.0 * v * (1.0 + 0.1 * 0.6 * v / 300.0)
+    return TestSet(tuple(Measurement("flat", 0.0, R, float(a), "peak_force", float(b),
+                                     0.01 * float(b), "synthetic") for a, b in zip(v, y)))
+
+
+def test_discretisation_uncertainty_is_the_shift_between_the_finest_two(tmp_path):
+    tests = _data()
+    staged = calibrate.fit_stages(tests, _chain(), free=("A",), start={"A": 400.0},
+                                  state_dir=str(tmp_path), progress=False)
+    a4, a8 = (s["params"]["A"] for s in staged.stages)
+    # A (1 + 0.4/N) = 500: the fit absorbs the discretisation error
+    assert a4 == pytest.approx(500.0 / 1.1, rel=1e-6) and a8 == pytest.approx(500.0 / 1.05, rel=1e-6)
+    assert staged.discretisation["A"] == pytest.approx(abs(a8 - a4))
+    # for N2 = 2 N1 the shift is the error left at N2 to leading order: here 0.91 of it, the
+    # rest second order (the model's error is 10 % at N1 = 4)
+    assert abs(a8 - 500.0) == pytest.approx(staged.discretisation["A"], rel=0.12)
+    assert staged.combined["A"] >= staged.discretisation["A"]
+    # the first-order Richardson value of the constant is closer still
+    assert abs(staged.extrapolated["A"] - 500.0) < 0.1 * abs(a8 - 500.0)
+    # noise-free, consistent data: the statistical error is tiny beside the discretisation one
+    assert staged.final.stderr["A"] < 1e-3 * staged.discretisation["A"]
+    record = json.loads((tmp_path / "stages.json").read_text())
+    assert [s["name"] for s in record["done"]] == ["discretised4", "discretised8"]
+    out = staged.to_json(tests)
+    assert out["discretisation_uncertainty"]["A"] == staged.discretisation["A"]
+
+
+def test_a_chain_resumes_across_stages(tmp_path):
+    tests = _data()
+    full = calibrate.fit_stages(tests, _chain(), free=("A", "alpha"), start={"A": 400.0},
+                                progress=False)
+
+    class Stop(Exception):
+        pass
+
+    calls = {"n": 0}
+    in_second = full.stages[0]["iterations"] + 1
+
+    def interrupt(it, u, loss):
+        calls["n"] += 1
+        if calls["n"] == in_second:  # the first iteration of the second stage
+            raise Stop
+
+    # interrupted in the second stage, after the first finished
+    chain = _chain()
+    first = calibrate.fit_stages(tests, chain[:1], free=("A", "alpha"), start={"A": 400.0},
+                                 state_dir=str(tmp_path / "a"), progress=False)
+    assert first.discretisation is None
+    with pytest.raises(Stop):
+        calibrate.fit_stages(tests, chain, free=("A", "alpha"), start={"A": 400.0},
+                             state_dir=str(tmp_path / "b"), progress=False, callback=interrupt)
+    record = json.loads((tmp_path / "b" / "stages.json").read_text())
+    assert len(record["done"]) == 1
+    resumed = calibrate.fit_stages(tests, chain, free=("A", "alpha"), start={"A": 400.0},
+                                   state_dir=str(tmp_path / "b"), progress=False, resume=True)
+    for n in ("A", "alpha"):
+        assert resumed.params[n] == pytest.approx(full.params[n], rel=1e-10)
+        assert resumed.discretisation[n] == pytest.approx(full.discretisation[n], rel=1e-8)
+    # another chain's record is refused
+    with pytest.raises(calibrate.StateMismatch, match="another chain"):
+        calibrate.fit_stages(tests, chain[::-1], free=("A", "alpha"), start={"A": 400.0},
+                             state_dir=str(tmp_path / "b"), progress=False, resume=True)
