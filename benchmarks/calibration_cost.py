@@ -68,6 +68,7 @@ def main():
     ap.add_argument("--resolutions", default="4,6")
     ap.add_argument("--free", default="A,B,alpha")
     ap.add_argument("--identify", action="store_true", help="singular values for all six")
+    ap.add_argument("--identify-only", action="store_true", help="skip the timings")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
@@ -98,29 +99,40 @@ def main():
                       f"{lay.particles.shape[0]} particles, soil {cfg.soil_depth / radius:.1f} R")
         space = ParameterSpace(free)
         _, _, res_jit, jac_jit = _compiled(tests, model, space, key)
-        u = jnp.asarray(space.to_unconstrained(params))
-        f1, fw, _ = _time(lambda: res_jit(u), a.repeats)
-        print(f"  residuals (every test, forward): first {f1:.1f} s, then {fw:.1f} s{ratio(fw)}")
-        j1, jw, _ = _time(lambda: jac_jit(u), a.repeats)
-        print(f"  one LM iteration (residuals + jacfwd over {','.join(free)}): first "
-              f"{j1:.1f} s, then {jw:.1f} s{ratio(jw)}; {jw / fw:.2f} × the forward")
-        if a.identify:
-            space6 = ParameterSpace(ALL)
-            _, _, _, jac6 = _compiled(tests, model, space6, key)
-            u6 = jnp.asarray(space6.to_unconstrained(params))
-            t = time.perf_counter()
-            _, J = jac6(u6)
-            J = np.asarray(J) / space6.dx_du(np.asarray(u6))[None, :] * np.array(
-                [float(getattr(params, n)) for n in ALL])[None, :]
-            S, V = np.linalg.svd(J, full_matrices=False)[1:]
-            print(f"  identifiability ({time.perf_counter() - t:.0f} s): singular values of "
-                  "d(residual)/d ln(constant), all six:")
-            for s, v in zip(S, V):
-                comp = " ".join(f"{v[i]:+.2f} {ALL[i]}" for i in np.argsort(-np.abs(v))
-                                if abs(v[i]) >= 0.3)
-                print(f"    {s:9.3g}  {comp}")
-            for i, n in enumerate(ALL):
-                print(f"    |dr/dln {n}| = {np.linalg.norm(J[:, i]):.3g}")
+        if not a.identify_only:
+            _timings(res_jit, jac_jit, space, params, free, a.repeats, ratio)
+        if a.identify or a.identify_only:
+            _identify(tests, model, key, params)
+
+
+def _timings(res_jit, jac_jit, space, params, free, repeats, ratio):
+    """Cost of one residual evaluation and of one LM iteration (residuals + Jacobian)."""
+    u = jnp.asarray(space.to_unconstrained(params))
+    f1, fw, _ = _time(lambda: res_jit(u), repeats)
+    print(f"  residuals (every test, forward): first {f1:.1f} s, then {fw:.1f} s{ratio(fw)}")
+    j1, jw, _ = _time(lambda: jac_jit(u), repeats)
+    print(f"  one LM iteration (residuals + jacfwd over {','.join(free)}): first "
+          f"{j1:.1f} s, then {jw:.1f} s{ratio(jw)}; {jw / fw:.2f} × the forward")
+
+
+def _identify(tests, model, key, params):
+    """Singular values and directions of d(residual)/d ln(constant) for all six constants."""
+    space6 = ParameterSpace(ALL)
+    _, _, _, jac6 = _compiled(tests, model, space6, key)
+    u6 = jnp.asarray(space6.to_unconstrained(params))
+    t = time.perf_counter()
+    _, J = jac6(u6)
+    J = np.asarray(J) / space6.dx_du(np.asarray(u6))[None, :] * np.array(
+        [float(getattr(params, n)) for n in ALL])[None, :]
+    S, V = np.linalg.svd(J, full_matrices=False)[1:]
+    print(f"  identifiability ({time.perf_counter() - t:.0f} s, compilation included): singular "
+          "values of d(residual)/d ln(constant), all six:")
+    for s_k, v in zip(S, V):
+        comp = " ".join(f"{v[i]:+.2f} {ALL[i]}" for i in np.argsort(-np.abs(v))
+                        if abs(v[i]) >= 0.3)
+        print(f"    {s_k:9.3g}  {comp}")
+    for i, n in enumerate(ALL):
+        print(f"    |dr/dln {n}| = {np.linalg.norm(J[:, i]):.3g}")
 
 
 if __name__ == "__main__":

@@ -45,6 +45,11 @@ def _parser():
     p.add_argument("--resolution", type=_resolutions,
                    help="MPM cells per nose radius, one value or several coarse to fine, e.g. "
                         "4,6 (model mpm only; default 4,6)")
+    p.add_argument("--jacobian", choices=("exact", "broyden"),
+                   help="MPM stages: jacfwd at every accepted point (exact, default), or one at "
+                        "the start / inherited from the coarser stage and Broyden-updated "
+                        "(broyden: an iteration costs one forward run; approximate standard "
+                        "errors) (model mpm only)")
     p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
                    help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
     p.add_argument("--force", action="store_true",
@@ -134,10 +139,13 @@ def _option_problems(args):
     problems = []
     if args.model != "mpm":
         for flag, value in (("--resolution", args.resolution),
-                            ("--max-duration", args.max_duration)):
+                            ("--max-duration", args.max_duration),
+                            ("--jacobian", args.jacobian)):
             if value is not None:
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
+    if args.jacobian == "broyden" and args.optimizer != "lm":
+        problems.append(f"--jacobian broyden needs --optimizer lm (got {args.optimizer})")
     if args.learning_rate is not None and args.optimizer != "adam":
         problems.append(f"--learning-rate applies to --optimizer adam only (got "
                         f"{args.optimizer}); drop it")
@@ -216,7 +224,8 @@ def main(argv=None) -> int:
                 _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force)
             model = models[-1]
             stages = [Stage(make_model("analytic"), max_iter=args.max_iter)]
-            stages += [Stage(m, max_iter=args.max_iter) for m in models]
+            stages += [Stage(m, max_iter=args.max_iter, jacobian=args.jacobian or "exact")
+                       for m in models]
             staged = fit_stages(tests, stages, free=free, start=start or None,
                                 optimizer=args.optimizer, state_dir=args.out, resume=args.resume,
                                 progress=not args.no_progress, ftol=1e-3, xtol=1e-3,

@@ -6,14 +6,20 @@ hemisphere and 30° cone noses (R = 1 cm) at 200, 300 and 400 m/s, peak and quas
 (the cone: peak force and drag coefficient), made by the MPM solver at 16 cells per radius
 with the paper's constants and 4 % noise.
 
-The demo fits the constants these data determine — A, B and alpha, per the identifiability
-analysis recorded in ``benchmarks/README.md`` — and holds M, n and G at stated values (here
-the paper's, which in a twin experiment are the truth: said so in the output).  From a start
-30 % off, three stages each start from the previous answer (:mod:`calibrate.stages`):
+What these data determine (``benchmarks/calibration_cost.py --identify``, the MPM model at 4
+cells per radius, all six constants): singular values of the Jacobian of the normalised
+residuals w.r.t. ln(constants) 147 (mostly n with alpha: the quasi-steady forces), 72 (B with
+A: the peaks), 23, 16, 11 and 0.77 (M alone).  So M is not determined; n, A, B, G and alpha are.
+The demo fits n, A and alpha (the two leading directions) and holds M, B and G at stated values
+— here the paper's, which in a twin experiment are the truth, as the output says — because a
+five-constant Jacobian at 4 cells per radius alone takes about six minutes on 2 cores.  From a
+start 30 % off, three stages each start from the previous answer (:mod:`calibrate.stages`):
 
 1. the analytic surrogate (seconds), on the rows it can predict;
-2. the MPM model at 4 cells per radius;
-3. the MPM model at 6 cells per radius.
+2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, then Broyden
+   updates, six iterations at most;
+3. the MPM model at 6 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
+   iterations at most.
 
 It prints the table (true, start, fitted, statistical and discretisation uncertainty) and
 writes ``result.json``, ``summary.md`` and plots to ``out/demo_calibration``.  An interrupted
@@ -39,8 +45,10 @@ from jaxpen import SandParams, soil  # noqa: E402
 
 FREE = ("M", "n", "A", "B", "G", "alpha")
 OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
-#: what the MPM twin determines (the identifiability analysis); M, n, G held
-MPM_FREE = ("A", "B", "alpha")
+#: fitted in the MPM demo: the leading directions of the identifiability analysis (n with
+#: alpha: the quasi-steady forces; A: the peaks); M is not determined by these data, B and G are
+#: (weaker) but held to keep the demo within 10 minutes (see the module docstring)
+MPM_FREE = ("n", "A", "alpha")
 MPM_RESOLUTIONS = (4, 6)
 
 
@@ -69,14 +77,22 @@ def mpm_demo(a) -> int:
     for src in sorted({m.source for m in tests}):
         print(f"  source: {src}")
     held = [k for k in FREE if k not in MPM_FREE]
-    print(f"Fitting {', '.join(MPM_FREE)} (what these data determine); {', '.join(held)} held "
-          "at the paper's values (in this twin experiment: the truth)")
+    print(f"Fitting {', '.join(MPM_FREE)}; {', '.join(held)} held at the paper's values (in this "
+          "twin experiment: the truth). These data leave M undetermined; B and G are determined "
+          "more weakly and held to keep the demo short")
     print("Stages: analytic surrogate, then MPM at "
           + " and ".join(f"{c} cells/R" for c in a.resolutions)
           + ", each from the previous answer; start 30 % off the truth\n")
+    # Each nose's three velocities run as one vmapped batch (batch_spread 2.1 covers 200-400 m/s):
+    # fewer compilations, which outweighs the slower tests' extra steps for a short fit.  Every
+    # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
+    # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
     stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
-    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c), max_iter=a.max_iter)
-               for c in a.resolutions]
+    budget = [a.max_iter or (3 if k == len(a.resolutions) - 1 else 6)
+              for k in range(len(a.resolutions))]
+    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c, batch_spread=2.1),
+                               max_iter=n_it, jacobian="broyden")
+               for c, n_it in zip(a.resolutions, budget)]
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
                                   state_dir=a.out, resume=a.resume, progress=not a.no_progress,
                                   ftol=1e-3, xtol=1e-3, gtol=1e-6)
@@ -116,7 +132,8 @@ def main(argv=None) -> int:
     p.add_argument("--resolutions", default=",".join(map(str, MPM_RESOLUTIONS)),
                    help="MPM cells per radius of the MPM stages, coarse to fine (default 4,6)")
     p.add_argument("--max-iter", type=int, default=None,
-                   help="iterations per stage (default: 8 per MPM stage, 30 for analytic)")
+                   help="iterations per MPM stage (default 6 at the coarse resolution(s), 3 at "
+                        "the finest; analytic 30)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -124,7 +141,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.model == "mpm":
         a.resolutions = tuple(int(c) for c in a.resolutions.split(","))
-        a.max_iter = 8 if a.max_iter is None else a.max_iter
         return mpm_demo(a)
     a.max_iter = 30 if a.max_iter is None else a.max_iter
     return surrogate_demo(a)

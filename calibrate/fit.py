@@ -211,9 +211,11 @@ class _Evaluator:
         self._last = (u_np.copy(), r, J)
         return r, J
 
-    def predict(self, u):
-        (_, predict, _, _), u = self._functions(u)
-        return np.asarray(predict(self.space.to_params(u)))
+    def soil_problems(self, u) -> list[str]:
+        """Why the constants at ``u`` are not a usable soil (non-monotone loading curve, ...),
+        checked before anything runs; empty when they are."""
+        from jaxpen.soil import params_problems
+        return params_problems(self.space.to_params(jnp.asarray(u)))
 
     def unstable_rows(self, r) -> list[str]:
         """Labels of the tests whose residual is not finite (an unstable or NaN run)."""
@@ -245,6 +247,9 @@ class FitResult:
             ``"0.71 G -0.70 M"``.
         params_soil: the full fitted :class:`SandParams`.
         start: the starting values of the free constants.
+        jacobian_u: the Jacobian of the residuals in ``u`` at the answer, (rows, free).
+        jacobian_kind: ``"exact"`` (``jacfwd`` at the answer) or ``"broyden"`` (secant-updated
+            from an earlier one: the statistical errors are approximate).
     """
 
     free: tuple
@@ -270,6 +275,8 @@ class FitResult:
     elapsed_s: float
     u: list
     start: dict | None = None
+    jacobian_u: list | None = None
+    jacobian_kind: str = "exact"
 
     def to_json(self, tests: TestSet | None = None, start: dict | None = None,
                 true: dict | None = None) -> dict:
@@ -289,7 +296,8 @@ class FitResult:
             "identifiability": {"singular_values": self.singular_values,
                                 "singular_vectors": self.singular_vectors,
                                 "undetermined": self.undetermined},
-            "optimizer": self.optimizer, "model": self.model, "skipped_rows": self.skipped,
+            "optimizer": self.optimizer, "jacobian": self.jacobian_kind,
+            "model": self.model, "skipped_rows": self.skipped,
             "elapsed_s": self.elapsed_s,
             "all_params": {f: float(getattr(self.params_soil, f))
                            for f in self.params_soil.__dataclass_fields__},
@@ -372,7 +380,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
         resume: bool = False, progress: bool = True, learning_rate: float = 0.05,
         ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
         skip_unsupported: bool = True, bounds: dict | None = None,
-        callback: Callable | None = None) -> FitResult:
+        callback: Callable | None = None, jacobian: str = "exact",
+        initial_jacobian=None) -> FitResult:
     """Fit the free soil constants to a test set.
 
     Args:
@@ -397,11 +406,22 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
         bounds: overrides of the transform bounds (see :class:`ParameterSpace`).
         callback: called as ``callback(iteration, u, loss)`` after each saved iteration (for
             tests that simulate an interruption by raising).
+        jacobian: LM only.  ``"exact"``: the forward-mode Jacobian at every accepted point
+            (trial points evaluated with it too, so it comes free on acceptance).
+            ``"broyden"``: one Jacobian at the start — ``initial_jacobian`` if given (e.g. the
+            previous, coarser stage's, :attr:`FitResult.jacobian_u`), else ``jacfwd`` — then
+            Broyden's rank-one secant update from every trial step, so that an iteration costs
+            one forward evaluation; the statistical errors then come from that updated
+            Jacobian (an approximation: said so in :attr:`FitResult.jacobian_kind`).
+        initial_jacobian: ``(rows, free)`` Jacobian of the residuals in ``u`` for
+            ``jacobian="broyden"``; ignored when its shape does not match.
     """
     t_start = time.perf_counter()
     model = make_model(model) if isinstance(model, str) else model
     if optimizer not in ("lm", "adam", "lbfgs"):
         raise ValueError(f"unknown optimizer {optimizer!r}; use lm, adam or lbfgs")
+    if jacobian not in ("exact", "broyden") or (jacobian == "broyden" and optimizer != "lm"):
+        raise ValueError(f"jacobian={jacobian!r}: use 'exact', or 'broyden' with optimizer lm")
     mask = model.supported(tests)
     skipped = [{"line": m.line, "row": m.label(), "why": model.unsupported(m)}
                for m, ok in zip(tests, mask) if not ok]
@@ -416,8 +436,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
     u0 = space.to_unconstrained(start if start is not None else space.base)
     ev = _Evaluator(used, model, space)
 
-    fingerprint = _fingerprint(used, model, space, optimizer,
-                               {"learning_rate": learning_rate} if optimizer == "adam" else {})
+    options = {"learning_rate": learning_rate} if optimizer == "adam" else {}
+    if jacobian == "broyden":
+        options["jacobian"] = "broyden"
+    fingerprint = _fingerprint(used, model, space, optimizer, options)
     state_path = os.path.join(state_dir, STATE_FILE) if state_dir else None
     if state_dir:
         os.makedirs(state_dir, exist_ok=True)
@@ -436,10 +458,16 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
     trial = lambda u: ev.residuals_and_jacobian(u)[0]  # noqa: E731
     runner = _run_lm if optimizer == "lm" else _run_optax
     try:
+        J0 = None
+        if jacobian == "broyden":
+            J0 = np.asarray(initial_jacobian, dtype=float) if initial_jacobian is not None else None
+            if J0 is not None and J0.shape != (len(used), len(space.free)):
+                J0 = None
         state = runner(optimizer, u0, trial, ev, max_iter, state_path, saved, fingerprint,
                        reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
                        gtol=gtol, start_values={n: float(v) for n, v in
-                                                space.to_physical(jnp.asarray(u0)).items()})
+                                                space.to_physical(jnp.asarray(u0)).items()},
+                       broyden=jacobian == "broyden", J0=J0)
     finally:
         reporter.close()
     u = np.asarray(state["u"], dtype=float)
@@ -516,12 +544,14 @@ def _save(state_path, state, callback):
 
 
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
-            ftol, xtol, gtol, start_values, max_step=3.0, **__):
+            ftol, xtol, gtol, start_values, max_step=3.0, broyden=False, J0=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one trial step, accepted or rejected; the saved state (``u``, ``lam``,
     ``nu``) determines the rest of the run, and ``r, J`` are recomputed from ``u`` on resume
-    (the same deterministic function, so the same numbers).
+    (the same deterministic function, so the same numbers).  With ``broyden`` a trial costs
+    a forward evaluation only and ``J`` follows Broyden's update; ``r`` and ``J`` are then
+    part of the saved state.
     """
     if saved is None:
         state = _new_state(fingerprint, u0, start_values)
@@ -529,7 +559,18 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     else:
         state = saved
     u = np.asarray(state["u"], dtype=float)
-    r, J = ev.residuals_and_jacobian(u)
+    unusable = ev.soil_problems(u)
+    if unusable:
+        raise ValueError("the starting constants are not a usable soil: " + unusable[0])
+    if broyden and "J" in state:
+        r, J = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
+    elif broyden and J0 is not None:
+        r, J = ev.residuals(u), J0
+    else:
+        r, J = ev.residuals_and_jacobian(u)
+    if broyden:
+        trial = ev.residuals
+        state["r"], state["J"] = r.tolist(), J.tolist()
     if not np.all(np.isfinite(r)):
         raise ValueError("at the starting constants these tests go unstable (NaN or CFL > 1): "
                          + "; ".join(ev.unstable_rows(r)) + ". Start from other constants, or "
@@ -552,11 +593,18 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         if big > max_step:
             step = step * (max_step / big)
         u_try = u + step
-        r_try = trial(u_try)
-        unstable = ev.unstable_rows(r_try)
-        loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
-        if unstable:
-            report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
+        unusable = ev.soil_problems(u_try)
+        if unusable:  # refused before running anything: it could only go unstable
+            r_try, unstable = np.full_like(r, np.nan), []
+            report.warn(f"  trial step rejected: not a usable soil ({unusable[0]})")
+        else:
+            r_try = trial(u_try)
+            unstable = ev.unstable_rows(r_try)
+            if unstable:
+                report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
+        loss_try = 0.5 * float(r_try @ r_try) if not (unstable or unusable) else math.inf
+        if broyden and not (unstable or unusable):  # secant update along the step taken
+            J = J + np.outer(r_try - r - J @ step, step) / float(step @ step)
         predicted = -(g @ step + 0.5 * step @ H @ step)
         rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
         accepted = bool(rho > 1e-4)
@@ -564,7 +612,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         if accepted:
             decrease = loss - loss_try
             u = u_try
-            r, J = ev.residuals_and_jacobian(u)
+            r, J = (r_try, J) if broyden else ev.residuals_and_jacobian(u)
             loss = 0.5 * float(r @ r)
             state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             state["nu"] = 2.0
@@ -582,9 +630,12 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 state["converged"], state["message"] = True, "damping diverged (no descent step)"
         state["u"] = [float(x) for x in u]
         state["loss"] = loss
+        if broyden:
+            state["r"], state["J"] = r.tolist(), J.tolist()
         state["history"].append({"iteration": state["iteration"], "loss": loss,
                                  "accepted": accepted, "lam": state["lam"],
-                                 **({"unstable": unstable} if unstable else {})})
+                                 **({"unstable": unstable} if unstable else {}),
+                                 **({"unusable_soil": unusable[0]} if unusable else {})})
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:
@@ -688,7 +739,12 @@ def _name_direction(names, v, threshold=0.3):
 
 
 def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, elapsed):
-    r, J_u = ev.residuals_and_jacobian(u)
+    if "J" in state:  # Broyden: the updated Jacobian the fit ended with
+        r, J_u = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
+        kind = "broyden"
+    else:
+        r, J_u = ev.residuals_and_jacobian(u)
+        kind = "exact"
     names = list(space.free)
     x = space.to_physical(jnp.asarray(u))
     x = np.array([float(x[n]) for n in names])
@@ -729,7 +785,8 @@ def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, ela
             undetermined.append({"singular_value": None, "relative": None,
                                  "direction": f"{n} (relative standard error > 100 %)",
                                  "constants": [n]})
-    preds = ev.predict(u)
+    # residual = (value - model) / uncertainty: the predictions without another model run
+    preds = np.asarray(tests.values) - r * np.asarray(tests.uncertainties)
 
     def clean(a):
         return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
@@ -745,4 +802,5 @@ def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, ela
         undetermined=undetermined, chi2_reduced=float(s2) if m > p else float("nan"),
         history=state["history"], params_soil=space.to_params(jnp.asarray(u)),
         optimizer=optimizer, model=model.describe(), skipped=skipped, elapsed_s=elapsed,
-        u=[float(v) for v in u], start=state.get("start"))
+        u=[float(v) for v in u], start=state.get("start"),
+        jacobian_u=[[float(x) for x in row] for row in J_u], jacobian_kind=kind)

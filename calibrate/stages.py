@@ -48,10 +48,16 @@ STAGES_FILE = "stages.json"
 
 @dataclasses.dataclass(frozen=True)
 class Stage:
-    """One fit of a chain: its model and its iteration budget."""
+    """One fit of a chain: its model, its iteration budget and how it gets its Jacobian.
+
+    ``jacobian="broyden"`` starts from the previous stage's Jacobian (same rows and constants)
+    and updates it from each step (one forward evaluation per iteration, see
+    :func:`calibrate.fit`); ``"exact"`` evaluates ``jacfwd`` at every accepted point.
+    """
 
     model: Model
     max_iter: int = 20
+    jacobian: str = "exact"
 
     @property
     def name(self) -> str:
@@ -101,12 +107,14 @@ def _summary(stage: Stage, result: FitResult) -> dict:
     return {"name": stage.name, "model": result.model, "params": result.params,
             "stderr": result.stderr, "iterations": result.iterations,
             "message": result.message, "elapsed_s": result.elapsed_s,
-            "chi2_reduced": result.chi2_reduced}
+            "chi2_reduced": result.chi2_reduced, "jacobian": result.jacobian_kind,
+            "jacobian_u": result.jacobian_u}
 
 
 def _fingerprint(tests, stages, free, base):
     return {"data": tests.fingerprint(), "stages": [s.model.describe() for s in stages],
             "max_iter": [s.max_iter for s in stages], "free": list(free),
+            "jacobian": [s.jacobian for s in stages],
             "base": {f: float(getattr(base, f)) for f in base.__dataclass_fields__}}
 
 
@@ -157,6 +165,31 @@ def richardson_constants(stages: list) -> dict | None:
             * n1 / (n2 - n1) for n in last["params"]}
 
 
+#: a constant handed to the next stage starts at least this fraction of its range inside its
+#: bounds (logit-transformed constants): at a bound the transform's slope vanishes and the next
+#: stage could not move it, whatever its own data say
+HANDOVER_MARGIN = 0.05
+
+
+def _inside_bounds(params: dict, free, base, bounds, verbose) -> dict:
+    from .fit import ParameterSpace
+    space = ParameterSpace(free, base, bounds)
+    out = dict(params)
+    for n in free:
+        spec = space.specs[n]
+        if spec[0] != "logit" or n not in out:
+            continue
+        lo, hi = spec[1], spec[2]
+        pad = HANDOVER_MARGIN * (hi - lo)
+        x = min(max(float(out[n]), lo + pad), hi - pad)
+        if x != float(out[n]):
+            if verbose:
+                print(f"  {n} = {float(out[n]):.4g} ended at its bound ({lo:g}, {hi:g}); the next "
+                      f"stage starts it at {x:.4g}", flush=True)
+            out[n] = x
+    return out
+
+
 def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DEFAULT_FREE,
                start: dict | None = None, base: SandParams | None = None,
                state_dir: str | None = None, resume: bool = False, progress: bool = True,
@@ -196,7 +229,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
     summaries = list(done)
     for k, stage in enumerate(stages):
         if k < len(done):
-            current = dict(done[k]["params"])
+            current = _inside_bounds(done[k]["params"], free, base, fit_kwargs.get("bounds"),
+                                     False)
             continue
         if not stage.model.supported(tests).any():
             if progress:
@@ -215,11 +249,15 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
             print(f"stage {k + 1}/{len(stages)}: {stage.name} from "
                   + ", ".join(f"{n}={float(current.get(n, getattr(base, n))):.4g}" for n in free),
                   flush=True)
+        previous_J = next((st.get("jacobian_u") for st in reversed(summaries)
+                           if not st.get("skipped")), None)
         result = fit(tests, stage.model, free=free, start=current or None, base=base,
                      max_iter=stage.max_iter, state_dir=sub, resume=resume_here,
-                     progress=progress, **fit_kwargs)
+                     progress=progress, jacobian=stage.jacobian,
+                     initial_jacobian=previous_J if stage.jacobian == "broyden" else None,
+                     **fit_kwargs)
         summaries.append(_summary(stage, result))
-        current = dict(result.params)
+        current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
         final = result
         if record_path:
             _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
@@ -230,7 +268,7 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
         prev = summaries[-2]["params"] if len(summaries) > 1 else start
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
-                    progress=False, **fit_kwargs)
+                    progress=False, jacobian=stages[-1].jacobian, **fit_kwargs)
     disc = discretisation_shift(summaries)
     combined = {}
     for n in final.params:

@@ -5,7 +5,8 @@ experiments: the forward model run with the paper's constants (``SandParams()``)
 multiplicative Gaussian noise of ``--noise`` (default 4 %) from a fixed seed, the uncertainty
 column set to the same relative level.  Every row's ``source`` says ``synthetic-<model>-twin``.
 
-    python scripts/make_twin_data.py --resolution 16   # MPM -> twin.csv (the demo's data)
+    python scripts/make_twin_data.py --resolution 16   # MPM -> twin.csv (the demo's data; 901 s
+                                                       # on 2 cores, 13 December 2026)
     python scripts/make_twin_data.py --model analytic  # surrogate -> twin_analytic.csv
 
 ``twin.csv`` (MPM, the data of ``make demo``): flat, hemisphere and 30° cone (R = 1 cm) at

@@ -225,3 +225,44 @@ def test_a_chain_resumes_across_stages(tmp_path):
     with pytest.raises(calibrate.StateMismatch, match="another chain"):
         calibrate.fit_stages(tests, chain[::-1], free=("A", "alpha"), start={"A": 400.0},
                              state_dir=str(tmp_path / "b"), progress=False, resume=True)
+
+
+def test_a_broyden_stage_reuses_the_coarse_jacobian_and_reaches_the_same_answer(tmp_path):
+    tests = _data()
+    exact = calibrate.fit_stages(tests, _chain(), free=("A", "alpha"), start={"A": 400.0},
+                                 progress=False)
+    chain = [calibrate.Stage(Discretised(4), max_iter=30),
+             calibrate.Stage(Discretised(8), max_iter=30, jacobian="broyden")]
+    calls = {"jac": 0}
+    import importlib
+    fit_mod = importlib.import_module("calibrate.fit")
+    original = fit_mod._Evaluator.residuals_and_jacobian
+
+    def counting(self, u):
+        if self.model.resolution == 8:
+            calls["jac"] += 1
+        return original(self, u)
+
+    fit_mod._Evaluator.residuals_and_jacobian = counting
+    try:
+        staged = calibrate.fit_stages(tests, chain, free=("A", "alpha"), start={"A": 400.0},
+                                      state_dir=str(tmp_path), progress=False, ftol=1e-14,
+                                      xtol=1e-12)
+    finally:
+        fit_mod._Evaluator.residuals_and_jacobian = original
+    assert calls["jac"] == 0  # the fine stage never ran jacfwd
+    assert staged.final.jacobian_kind == "broyden"
+    for n in ("A", "alpha"):
+        assert staged.params[n] == pytest.approx(exact.params[n], rel=1e-6)
+    # the saved state carries the updated Jacobian, so a resumed fit continues with it
+    state = json.loads((tmp_path / "stage2-discretised8" / "fit_state.json").read_text())
+    assert np.asarray(state["J"]).shape == (len(tests), 2)
+
+
+def test_the_bundled_mpm_twin_is_labelled_synthetic_and_complete():
+    tests = calibrate.load_tests(calibrate.data_path("twin.csv"))
+    assert len(tests) == 18
+    assert all(m.source.startswith("synthetic-mpm-twin") and "16 cells/radius" in m.source
+               for m in tests)
+    assert {(m.nose, m.velocity) for m in tests} == {
+        (n, v) for n in ("flat", "hemisphere", "cone") for v in (200.0, 300.0, 400.0)}

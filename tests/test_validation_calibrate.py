@@ -107,6 +107,11 @@ def refused(argv, capsys, text):
     (["--optimizer", "lm", "--learning-rate", "0.1"], "--learning-rate applies to --optimizer "
                                                       "adam only"),
     (["--model", "mpm", "--resolution", "2"], "'2' is outside [3, inf)"),
+    (["--model", "mpm", "--resolution", "4,3"], "coarse to fine"),
+    (["--model", "mpm", "--resolution", "4,2"], "'2' is outside [3, inf)"),
+    (["--model", "analytic", "--jacobian", "broyden"], "--jacobian applies to --model mpm"),
+    (["--model", "mpm", "--jacobian", "broyden", "--optimizer", "adam"],
+     "--jacobian broyden needs --optimizer lm"),
     (["--max-iter", "-1"], "--max-iter: '-1' is outside [0, 100000]"),
     (["--learning-rate", "nan", "--optimizer", "adam"], "'nan' is outside (0, 10]"),
 ])
@@ -181,8 +186,9 @@ def test_corrupted_values_and_missing_optimiser_state(tmp_path):
 
 
 def test_mpm_fit_over_the_memory_budget_is_refused(tmp_path, capsys):
-    code, err = run([write(tmp_path, GOOD), "--model", "mpm", "--resolution", "60",
+    close = HEADER + "flat,,190,peak_force,106000,3300,syn\nflat,,200,peak_force,111856,3300,syn\n"
+    code, err = run([write(tmp_path, close), "--model", "mpm", "--resolution", "60",
                      "--out", str(tmp_path / "o"), "--no-progress"], capsys)
     assert code == 2 and len(err) == 1 and "over the 8 GiB memory budget" in err[0], err
-    assert "× 2 runs" in err[0]  # the two velocities of the flat-nose group, vmapped
+    assert "× 2 runs" in err[0]  # the two velocities of one batch (similar durations), vmapped
     assert not (tmp_path / "o" / "fit_state.json").exists()
