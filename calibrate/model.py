@@ -4,9 +4,11 @@ A model turns a test set into a pure function ``predict(params) -> Float[Array, 
 (SI units, the row order of the test set) that ``jax.jit`` and ``jax.jacfwd`` see through.
 
 * :class:`MPMModel` (``"mpm"``): each test condition run with :func:`jaxpen.simulate` at
-  ``resolution`` cells per radius, constant velocity (the inverse experiment); the velocities
-  that share a nose are batched with ``jax.vmap``; the quantities are read with
-  :mod:`jaxpen.signals` (filter width :data:`jaxpen.signals.DEFAULT_FILTER_WIDTH`).
+  ``resolution`` cells per radius, constant velocity (the inverse experiment), for its own
+  duration and depth; velocities of one nose with similar durations are batched with
+  ``jax.vmap``; the time step is sized for the trial constants (a ladder of wave speeds); the
+  quantities are read with :mod:`jaxpen.signals` (filter width
+  :data:`jaxpen.signals.DEFAULT_FILTER_WIDTH`).  See ``docs/calibration.md``.
 * :class:`AnalyticModel` (``"analytic"``): the paper's closed forms — flat-nose peak
   ``= piston_shock(V).stress × π R²`` (first-impact contact pressure: the exact uniaxial-strain shock);
   quasi-steady force of a flat end or a hemisphere from (3.1) with ``Cx = 1``; a cone's drag

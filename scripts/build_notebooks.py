@@ -224,11 +224,11 @@ result = calibrate.fit(tests, model="analytic", free=free, start=start, max_iter
 for k in free:
     print(f"{k:6s} true {float(getattr(true, k)):12.5g}  start {start[k]:12.5g}  "
           f"fitted {result.params[k]:12.5g} ± {result.stderr[k]:.2g}")"""),
-    new_markdown_cell("The same surrogate fitted to the **MPM** twin (`twin.csv`, the solver at 6 cells "
+    new_markdown_cell("The same surrogate fitted to the **MPM** twin (`twin.csv`, the solver at 16 cells "
                       "per radius) cannot recover the truth: the paper's analytic relations are not the "
                       "solver (its quasi-steady force is ≈ 1.45 × (3.1) at 10 cells per radius), so the "
                       "fitted constants absorb the model-form difference. Calibrate with `model=\"mpm\"` "
-                      "(slow on a CPU) to fit the solver itself."),
+                      "(`calibrate.fit_stages`, `make demo`) to fit the solver itself."),
     new_code_cell("""\
 mpm_twin = calibrate.load_tests(calibrate.data_path("twin.csv"))
 biased = calibrate.fit(mpm_twin, model="analytic", free=free, start=start, max_iter=5 if SMOKE else 40,

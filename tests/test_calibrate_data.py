@@ -19,11 +19,9 @@ def write(tmp_path, text, name="tests.csv"):
     return str(p)
 
 
-@pytest.mark.parametrize("name", ["twin.csv", "twin_analytic.csv"])
-def test_bundled_twins_load_and_say_they_are_synthetic(name):
-    if not os.path.exists(calibrate.data_path(name)):
-        pytest.skip(f"{name} not generated yet (scripts/make_twin_data.py)")
-    twin = load_tests(calibrate.data_path(name))
+def test_bundled_analytic_twin_loads_and_says_it_is_synthetic():
+    # (the MPM twin, twin.csv, the demo's nine tests at 16 cells/R: tests/test_stages.py)
+    twin = load_tests(calibrate.data_path("twin_analytic.csv"))
     assert len(twin) >= 40
     assert all(m.source.startswith("synthetic") for m in twin)
     assert {m.nose for m in twin} == {"flat", "hemisphere", "cone"}
