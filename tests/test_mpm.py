@@ -1,6 +1,7 @@
 """The axisymmetric MPM solver: verification (DESIGN.md §9.3) on small, fast cases."""
 
 import dataclasses
+import os
 
 import equinox as eqx
 import jax
@@ -153,3 +154,25 @@ def test_config_is_static_and_recompiles_only_on_change():
     b = jaxpen.SimConfig()
     assert a == b and hash(a) == hash(b)
     assert dataclasses.replace(a, cells_per_radius=8) != a
+
+
+def test_float32_runs_stay_float32_and_agree_with_float64():
+    # with jax_enable_x64 on (the suite's setting) nothing may promote the time loop to float64
+    r64 = jaxpen.simulate(TINY, PARAMS, 200.0, friction=0.2)
+    r32 = jaxpen.simulate(dataclasses.replace(TINY, dtype="float32"), PARAMS, 200.0, friction=0.2)
+    assert r32.force.dtype == np.float32 and r32.depth.dtype == np.float32
+    assert not bool(r32.unstable.any())
+    f64, f32 = np.asarray(r64.force), np.asarray(r32.force)
+    np.testing.assert_allclose(f32, f64, rtol=2e-3, atol=2e-3 * np.max(np.abs(f64)))
+
+
+def test_wave_speed_bound_is_the_same_without_x64():
+    # float32 JAX used to round the bound's 1 - 1e-9 to 1 and halve it (1836 against 3653 m/s)
+    import subprocess
+    import sys
+    code = ("import jaxpen; from jaxpen import analytic; "
+            "print(repr(analytic.max_wave_speed(300.0)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "JAX_ENABLE_X64": "0"}, check=True)
+    from jaxpen import analytic
+    assert float(out.stdout.strip()) == pytest.approx(analytic.max_wave_speed(300.0), rel=1e-5)
