@@ -254,7 +254,9 @@ def main(argv=None) -> int:
     if staged is not None:
         for st in staged.stages:
             print(f"stage {st['name']}: {st['iterations']} iterations, {st['elapsed_s']:.0f} s")
-    print(summary_table(result, start=result.start,
+    chain_start = ({n: start.get(n, float(getattr(SandParams(), n))) for n in free}
+                   if staged is not None else result.start)
+    print(summary_table(result, start=chain_start,
                         discretisation=staged.discretisation if staged else None))
     if staged is not None and staged.discretisation is None:
         print("(one MPM resolution: give two, e.g. --resolution 4,6, for the discretisation "

@@ -249,8 +249,11 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
             print(f"stage {k + 1}/{len(stages)}: {stage.name} from "
                   + ", ".join(f"{n}={float(current.get(n, getattr(base, n))):.4g}" for n in free),
                   flush=True)
+        # only a stage of the same model hands on its Jacobian (a surrogate's sensitivities
+        # are not the solver's)
         previous_J = next((st.get("jacobian_u") for st in reversed(summaries)
-                           if not st.get("skipped")), None)
+                           if not st.get("skipped")
+                           and st["model"].get("name") == stage.model.name), None)
         result = fit(tests, stage.model, free=free, start=current or None, base=base,
                      max_iter=stage.max_iter, state_dir=sub, resume=resume_here,
                      progress=progress, jacobian=stage.jacobian,
