@@ -1,4 +1,4 @@
-"""Analytic relations of the source paper (DESIGN.md §3.5 and §7), differentiable in JAX.
+"""Analytic relations of the source paper (docs/design.md, "Analytic relations"), differentiable in JAX.
 
 * :func:`uniaxial_stress` — compressive axial stress ``sigma(rho) = p(rho) + q(rho)`` on the
   monotonic uniaxial-strain loading path;
@@ -16,6 +16,7 @@ default ``ImplicitAdjoint``), never from unrolling the iterations.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -153,7 +154,7 @@ uniaxial_deviator.__doc__ = _uniaxial_deviator.__doc__
 
 def uniaxial_stress(rho: ArrayLike, params: SandParams) -> Array:
     """Compressive axial stress ``sigma = p + q`` (Pa, compression positive) on the monotonic
-    uniaxial-strain loading path from the stress-free state (DESIGN.md §3.5).
+    uniaxial-strain loading path from the stress-free state (docs/design.md).
 
     Args:
         rho: density, kg/m³, any shape (0 stress for ``rho <= rho0``).
@@ -268,6 +269,12 @@ def piston_shock(velocity: ArrayLike, params: SandParams) -> ShockState:
 _piston_shock_batch = jax.jit(jax.vmap(_piston_shock_scalar, in_axes=(0, None)))
 
 
+@functools.lru_cache(maxsize=64)
+def default_max_wave_speed(max_velocity: float) -> float:
+    """:func:`max_wave_speed` of the paper's sand (cached per velocity, m/s)."""
+    return max_wave_speed(float(max_velocity), SandParams())
+
+
 def max_wave_speed(max_velocity: float, params: SandParams | None = None) -> float:
     """The fastest wave in sand struck by a body at up to ``max_velocity`` (m/s), m/s.
 
@@ -339,7 +346,7 @@ _loading_density_batch = jax.jit(jax.vmap(_loading_density_scalar, in_axes=(0, N
 
 
 # ----------------------------------------------------------------------------------------------
-# Penetration estimates (DESIGN.md §7)
+# Penetration estimates (docs/design.md, "Analytic relations")
 # ----------------------------------------------------------------------------------------------
 
 def _nose_geometry(nose, radius):
@@ -407,7 +414,7 @@ def cone_coefficient_from_density(density: ArrayLike, half_angle_deg: ArrayLike,
 
     with ``b = rho0/rho``, ``a = 1/(1 - b)``, ``ν = 2 sin φ / (1 + sin φ)``, ``φ`` the friction
     angle (30° in the paper), normalised with ``rho0`` as in the paper's (3.4).  ``V`` enters only
-    through ``rho``.  (An interpretation of a garbled formula: DESIGN.md §7.)
+    through ``rho``.  (An interpretation of a garbled formula: docs/design.md.)
 
     Args:
         density: shock density, kg/m³ (> rho0), any shape.
@@ -428,7 +435,7 @@ def cone_coefficient_from_density(density: ArrayLike, half_angle_deg: ArrayLike,
 
 def cone_drag_coefficient(velocity: ArrayLike, half_angle_deg: ArrayLike, params: SandParams,
                           method: str = "seed", friction_angle_deg: float = 30.0) -> Array:
-    """Drag coefficient ``Cx`` of a cone of half-angle ``β`` penetrating at ``V`` (DESIGN.md §7).
+    """Drag coefficient ``Cx`` of a cone of half-angle ``β`` penetrating at ``V`` (docs/design.md).
 
     The shock density that (3.2) needs comes from
 

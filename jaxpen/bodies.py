@@ -1,6 +1,6 @@
 """Noses of bodies of revolution, as signed distance functions in the body frame.
 
-Body frame (DESIGN.md §5): ``r >= 0`` the distance from the axis, ``zeta = z - z_tip`` with ``z``
+Body frame (docs/design.md, "Conventions"): ``r >= 0`` the distance from the axis, ``zeta = z - z_tip`` with ``z``
 pointing into the soil.  The tip is the body's largest ``z``, so body material lies at
 ``zeta <= 0``; ``x = -zeta`` is the axial distance behind the tip.  Every nose continues as a
 semi-infinite cylinder of radius ``radius`` behind its head.

@@ -1,4 +1,4 @@
-"""1D explicit Lagrangian column in uniaxial strain (DESIGN.md §9.2): a piston driven into sand.
+"""1D explicit Lagrangian column in uniaxial strain (docs/design.md, "The 1D verification column"): a piston driven into sand.
 
 A staggered von Neumann–Richtmyer scheme: node positions and velocities (leapfrog, velocities at
 half steps), cell-centred soil state (density, maximum density ``rho_max``, deviator).  The soil
@@ -27,7 +27,6 @@ No ``jax.grad`` inside the step: the soil model's slopes are closed form.
 
 from __future__ import annotations
 
-import functools
 import math
 import warnings
 
@@ -128,11 +127,10 @@ class _State(eqx.Module):
 # Static time step
 # ----------------------------------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=64)
 def _max_wave_speed(max_velocity: float) -> float:
-    """:func:`jaxpen.analytic.max_wave_speed` of the default sand (cached per velocity)."""
-    from .analytic import max_wave_speed  # local import: analytic is not needed otherwise
-    return max_wave_speed(max_velocity, SandParams())
+    """:func:`jaxpen.analytic.default_max_wave_speed`: the default sand's bound, m/s."""
+    from .analytic import default_max_wave_speed  # local import: analytic is not needed otherwise
+    return default_max_wave_speed(max_velocity)
 
 
 def time_step(dx: float, *, cfl: float = 0.5, max_velocity: float = 500.0,

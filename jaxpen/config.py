@@ -135,13 +135,8 @@ def max_wave_speed(config: SimConfig) -> float:
     :func:`jaxpen.analytic.max_wave_speed` of the paper's sand at ``config.max_velocity``."""
     if config.wave_speed is not None:
         return config.wave_speed
-    from .analytic import max_wave_speed as bound
-    return _default_wave_speed(config.max_velocity, bound)
-
-
-@functools.lru_cache(maxsize=64)
-def _default_wave_speed(max_velocity, bound):
-    return bound(max_velocity, soil.SandParams())
+    from .analytic import default_max_wave_speed
+    return default_max_wave_speed(config.max_velocity)
 
 
 def cfl_time_step(config: SimConfig) -> float:

@@ -53,7 +53,7 @@ def loading_diagram(params: soil.SandParams | None = None, rho_max: float | None
 def piston_face_stress(velocities=(100.0, 276.0, 400.0), params: soil.SandParams | None = None,
                        **column_kwargs):
     """Piston-face stress history of the 1D uniaxial-strain column against the exact shock
-    stress (DESIGN.md §3.5), one curve per piston speed.
+    stress (docs/design.md, "Analytic relations"), one curve per piston speed.
 
     Args:
         velocities: piston speeds, m/s.

@@ -7,9 +7,10 @@ Any ``SimConfig`` field can be overridden by keyword (``cells_per_radius=8``,
 * 150 µs of penetration, outputs every 1 µs.
 
 At 276 m/s the compression wave (≈ 1.2 km/s) returns from the bottom after ≈ 200 µs, after the
-150 µs window; the side wall's reflection reaches the nose earlier (≈ 60 µs).  The prototype in
-DESIGN.md §4 saw the quasi-steady force drop by about 6% from a 4R to an 8R container: widen
-``container_radius`` for a study of that effect (cost grows with its square).
+150 µs window; the side wall's reflection reaches the nose earlier (≈ 60 µs).  The side wall
+carries about 9 % of the quasi-steady force at 6 cells per radius (``benchmarks/README.md``,
+error budget): widen ``container_radius`` for a study of that effect (cost grows with its
+square).
 """
 
 from __future__ import annotations

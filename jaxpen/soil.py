@@ -1,11 +1,11 @@
 """Grigoryan's model of soft soil (sand), as pure differentiable JAX functions.
 
 Every function broadcasts over arrays of densities / pressures and is differentiable with
-respect to every field of :class:`SandParams`.  Conventions (DESIGN.md §2): SI units,
+respect to every field of :class:`SandParams`.  Conventions (docs/design.md): SI units,
 pressure ``p > 0`` in compression, deviator components stored along a trailing axis of
 length 4 in the order ``(s_rr, s_zz, s_thth, s_rz)`` with ``s_thth = -(s_rr + s_zz)``.
 
-The pieces (DESIGN.md §3):
+The pieces (docs/design.md, "Soil model"):
 
 * loading curve ``p = f(rho)``: power law ``M eps**n`` (``eps = 1 - rho0/rho``) up to ``rho1``,
   cubic Bézier junction (C¹ at both ends) up to ``rho4``, Hugoniot
@@ -301,7 +301,7 @@ def _hugoniot(eps, params):
 
 
 def bezier_control_points(params: SandParams):
-    """Control points ``(rho_i, p_i)``, i = 1..4, of the Bézier junction (DESIGN.md §3.1).
+    """Control points ``(rho_i, p_i)``, i = 1..4, of the Bézier junction (docs/design.md).
 
     ``rho2 = (1 + bezier_a) rho1`` and ``rho3 = (1 - bezier_b) rho4`` (the paper's garbled
     "rho2 = 1 + alpha rho1"); ``p2``, ``p3`` lie on the tangents of the power law at ``rho1`` and
@@ -367,7 +367,7 @@ def _loading(rho, params):
 
 
 def loading_pressure(rho: ArrayLike, params: SandParams) -> Array:
-    """Pressure on the loading curve ``p = f(rho)`` (DESIGN.md §3.1), Pa.
+    """Pressure on the loading curve ``p = f(rho)`` (docs/design.md), Pa.
 
     Args:
         rho: density, kg/m³, any shape.  ``rho <= rho0`` gives 0 (no tension).
@@ -530,7 +530,7 @@ def radial_return(s: ArrayLike, p: ArrayLike, params: SandParams) -> Array:
 
 def deviator_update(s: ArrayLike, velocity_gradient: ArrayLike, hoop_rate: ArrayLike,
                     dt: ArrayLike, params: SandParams, p: ArrayLike | None = None) -> Array:
-    """One explicit step of the Jaumann deviator equation (DESIGN.md §3.4), then radial return.
+    """One explicit step of the Jaumann deviator equation (docs/design.md), then radial return.
 
     ``s <- R (s) R^T + 2 G dt (D - tr(D)/3 I)`` with ``R = exp(W dt)`` the exact rotation of the
     in-plane spin ``W_rz = ½(dv_r/dz - dv_z/dr)``: the first-order form

@@ -1,4 +1,4 @@
-"""Analytic relations (DESIGN.md §3.5, §7): uniaxial path, piston shock, (3.1), (3.2)."""
+"""Analytic relations (docs/design.md): uniaxial path, piston shock, (3.1), (3.2)."""
 
 import equinox as eqx
 import jax
@@ -207,7 +207,7 @@ def test_quasi_steady_force_values():
                                rtol=1e-14)
     np.testing.assert_allclose(analytic.quasi_steady_force(V, Hemisphere(R), P, 1.3),
                                1.3 * hemi, rtol=1e-14)
-    assert 45e3 < flat < 47e3  # DESIGN.md §4 quotes ~46 kN for this case
+    assert 45e3 < flat < 47e3  # the paper's (3.1): ~46 kN for this case
     with pytest.raises(ValueError):
         analytic.quasi_steady_force(V, "flat", P)
     with pytest.raises(ValueError, match="cone"):

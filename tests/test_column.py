@@ -1,4 +1,4 @@
-"""Verification ladder step 2: the 1D uniaxial-strain column (DESIGN.md §9.2)."""
+"""Verification ladder step 2: the 1D uniaxial-strain column (docs/design.md)."""
 
 import functools
 

@@ -1,4 +1,4 @@
-"""Contact-pressure profile along the body surface (DESIGN.md §5, issue 5 item 3)."""
+"""Contact-pressure profile along the body surface (docs/design.md, docs/contact.md)."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""The axisymmetric MPM solver: verification (DESIGN.md §9.3) on small, fast cases."""
+"""The axisymmetric MPM solver: verification (docs/design.md, verification ladder) on small, fast cases."""
 
 import dataclasses
 import os

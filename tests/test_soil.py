@@ -1,4 +1,4 @@
-"""Verification ladder step 1: the soil model (DESIGN.md §3, §9.1)."""
+"""Verification ladder step 1: the soil model (docs/design.md)."""
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +13,7 @@ CONSTANTS = ("M", "n", "A", "B", "G", "alpha")
 
 
 def _agrees_to_printed_digits(value, printed: str, unit: float = 1.0):
-    """DESIGN.md prints its check numbers rounded (e.g. 10.89 MPa): ``value`` must round to the
+    """The specification this project started from prints its check numbers rounded (e.g. 10.89 MPa): ``value`` must round to the
     printed figure, i.e. lie within half a unit of its last printed digit."""
     decimals = len(printed.split(".")[1]) if "." in printed else 0
     half_ulp = 0.5 * 10.0 ** (-decimals)
