@@ -26,6 +26,8 @@ import os
 import sys
 
 from jaxpen import validation
+from jaxpen.observables import OBSERVABLES
+from jaxpen.problems import NOSES
 
 __all__ = ["main", "parse_args"]
 
@@ -34,12 +36,18 @@ def _parser():
     num = validation.arg_number
     p = validation.OneLineParser(
         prog="jaxpen-calibrate",
-        description="Fit Grigoryan's sand constants to measured peak / quasi-steady forces.")
+        description="Fit soil constants (Grigoryan's sand by default) to measured peak / "
+                    "quasi-steady forces.")
     p.add_argument("data", help="CSV of tests (columns: nose, half_angle_deg, velocity, quantity, "
                                 "value, uncertainty, source[, radius]) or a two-column "
                                 "'velocity,value' export with the metadata options below")
-    p.add_argument("--free", default="M,n,A,B,G,alpha",
-                   help="comma-separated constants to fit (default M,n,A,B,G,alpha)")
+    p.add_argument("--free", default=None,
+                   help="comma-separated constants to fit (default: the soil model's, for "
+                        "Grigoryan's sand M,n,A,B,G,alpha)")
+    p.add_argument("--soil", metavar="FILE.json",
+                   help='the soil model and its fixed constants, a JSON object {"model": '
+                        '"grigoryan" | "tabulated", constant: value, ...} (default the paper\'s '
+                        "sand); a tabulated soil fits with --model mpm or piston")
     p.add_argument("--model", default="analytic", choices=("mpm", "analytic", "piston"),
                    help="forward model (default analytic: seconds; mpm: the full solver)")
     p.add_argument("--resolution", type=_resolutions,
@@ -68,11 +76,11 @@ def _parser():
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     g = p.add_argument_group("metadata for a two-column (velocity, value) file")
-    g.add_argument("--nose", choices=("flat", "hemisphere", "cone"))
+    g.add_argument("--nose", choices=tuple(NOSES))
     g.add_argument("--half-angle", type=num(*validation.HALF_ANGLE_RANGE, unit="deg",
                                             hint=validation.HINTS["half_angle"]),
                    help="cone half-angle, degrees")
-    g.add_argument("--quantity", choices=("peak_force", "quasi_steady_force", "drag_coefficient"))
+    g.add_argument("--quantity", choices=tuple(OBSERVABLES))
     g.add_argument("--uncertainty", help="absolute (SI) or a percentage such as 10%%")
     g.add_argument("--source", help="where the numbers come from (e.g. 'digitised, Fig. 9')")
     g.add_argument("--radius", type=num(*validation.RADIUS_RANGE, unit="m",
@@ -160,10 +168,10 @@ def _option_problems(args):
     return problems
 
 
-def _mpm_cost(model, tests, n_free, force):
+def _mpm_cost(model, tests, n_free, force, soil):
     """Print the cost of one Jacobian evaluation of the MPM model (its largest nose group) and
     refuse it above the memory budget unless ``force`` (``ValueError``)."""
-    from jaxpen.soil import SandParams
+    import numpy as np
 
     groups = {}
     for m in tests:
@@ -171,8 +179,9 @@ def _mpm_cost(model, tests, n_free, force):
     worst = None
     for (nose, half, radius), velocities in groups.items():
         for v in model.batches(model.nose(nose, half, radius), velocities):
-            cfg = model.config(nose, half, radius, v)
-            validation.check_run(cfg, SandParams(), v, 0.0)
+            cfg = model.config(nose, half, radius, v,
+                               model.wave_speed_level(float(np.max(v)), soil))
+            validation.check_run(cfg, soil, v, 0.0)
             cost = validation.estimate_cost(cfg, batch=len(v), tangents=n_free)
             worst = cost if worst is None or cost.memory > worst.memory else worst
     print(f"estimate (one Jacobian, largest batch, {n_free} tangents, "
@@ -186,22 +195,33 @@ def main(argv=None) -> int:
     import jax
     jax.config.update("jax_enable_x64", True)  # calibration runs in float64: the gradient checks and LM steps need it
 
-    from jaxpen import soil
     from jaxpen.soil import SandParams
 
     from . import data as data_mod
-    from .fit import TRANSFORMS, StateMismatch, fit
+    from jaxpen.soil_model import load_soil
+
+    from .fit import StateMismatch, fit
     from .model import make_model
     from .report import summary_table, write_report
 
     problems = _option_problems(args)
-    free = _parse_free(args.free, TRANSFORMS, problems)
+    base = SandParams()
+    if args.soil:
+        try:
+            base = load_soil(args.soil)
+        except ValueError as err:
+            problems.append(f"--soil: {err}")
+    free = (_parse_free(args.free, type(base).fit_transforms, problems) if args.free is not None
+            else type(base).default_free)
     start = _parse_start(args.start, free, problems)
     if start and not problems:
         try:
-            SandParams().replace(**start)  # a usable soil to start from (finite, monotone)
+            base.replace(**start)  # a usable soil to start from (finite, monotone)
         except ValueError as err:
             problems.append(f"--start: {err}")
+    if args.model == "analytic" and not isinstance(base, SandParams):
+        problems.append(f"--model analytic is the paper's relations for its sand; fit a "
+                        f"{type(base).__name__} with --model mpm or piston")
     tests = None
     try:
         tests = data_mod.load_tests(args.data, nose=args.nose, half_angle_deg=args.half_angle,
@@ -221,12 +241,14 @@ def main(argv=None) -> int:
             models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6)
                       for c in resolutions]
             for m in models:
-                _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force)
+                _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force, base)
             model = models[-1]
-            stages = [Stage(make_model("analytic"), max_iter=args.max_iter)]
+            # the analytic surrogate starts the chain for the paper's sand only
+            stages = ([Stage(make_model("analytic"), max_iter=args.max_iter)]
+                      if isinstance(base, SandParams) else [])
             stages += [Stage(m, max_iter=args.max_iter, jacobian=args.jacobian or "exact")
                        for m in models]
-            staged = fit_stages(tests, stages, free=free, start=start or None,
+            staged = fit_stages(tests, stages, free=free, start=start or None, base=base,
                                 optimizer=args.optimizer, state_dir=args.out, resume=args.resume,
                                 progress=not args.no_progress, ftol=1e-3, xtol=1e-3,
                                 learning_rate=0.05 if args.learning_rate is None
@@ -234,7 +256,8 @@ def main(argv=None) -> int:
             result = staged.final
         else:
             model = make_model(args.model)
-            result = fit(tests, model, free=free, start=start or None, optimizer=args.optimizer,
+            result = fit(tests, model, free=free, start=start or None, base=base,
+                         optimizer=args.optimizer,
                          max_iter=args.max_iter, state_dir=args.out, resume=args.resume,
                          progress=not args.no_progress,
                          learning_rate=0.05 if args.learning_rate is None else args.learning_rate)
@@ -254,7 +277,7 @@ def main(argv=None) -> int:
     if staged is not None:
         for st in staged.stages:
             print(f"stage {st['name']}: {st['iterations']} iterations, {st['elapsed_s']:.0f} s")
-    chain_start = ({n: start.get(n, float(getattr(SandParams(), n))) for n in free}
+    chain_start = ({n: start.get(n, float(getattr(base, n))) for n in free}
                    if staged is not None else result.start)
     print(summary_table(result, start=chain_start,
                         discretisation=staged.discretisation if staged else None))
@@ -265,7 +288,7 @@ def main(argv=None) -> int:
           f"results in {os.path.join(args.out, 'result.json')}")
     for d in result.undetermined:
         print(f"not determined by these data: {d['direction']}")
-    for problem in soil.params_problems(result.params_soil):
+    for problem in result.params_soil.problems():
         print(f"jaxpen-calibrate: warning: the fitted constants are not a usable soil: {problem}",
               file=sys.stderr)
     return 0

@@ -8,7 +8,8 @@ column             meaning
 nose               ``flat``, ``hemisphere`` or ``cone``
 half_angle_deg     cone half-angle, degrees (empty or 0 for flat / hemisphere)
 velocity           impact velocity, m/s (> 0)
-quantity           ``peak_force`` (N), ``quasi_steady_force`` (N) or ``drag_coefficient`` (-)
+quantity           ``peak_force`` (N), ``quasi_steady_force`` (N) or ``drag_coefficient`` (-):
+                   the observables of :data:`jaxpen.observables.OBSERVABLES`
 value              the measured value, SI (N for forces)
 uncertainty        its standard uncertainty, same unit as ``value``, or a percentage ``"5%"``
 source             where the number comes from ("measured, lab X 2024", "synthetic-...")
@@ -37,21 +38,19 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from jaxpen import validation
+from jaxpen.observables import OBSERVABLES
+from jaxpen.problems import NOSES as _NOSE_REGISTRY
 
 __all__ = ["Measurement", "TestSet", "DataError", "load_tests", "NOSES", "QUANTITIES",
            "DEFAULT_RADIUS", "MAX_ROWS", "MAX_FILE_BYTES"]
 
-NOSES = ("flat", "hemisphere", "cone")
-QUANTITIES = ("peak_force", "quasi_steady_force", "drag_coefficient")
+#: The named noses (:data:`jaxpen.problems.NOSES`).
+NOSES = tuple(_NOSE_REGISTRY)
+#: The measurable quantities (the ``quantity`` column): the registry :data:`jaxpen.observables.OBSERVABLES`.
+QUANTITIES = tuple(OBSERVABLES)
 REQUIRED = ("nose", "half_angle_deg", "velocity", "quantity", "value", "uncertainty", "source")
 #: Body radius (m) assumed when the file has no ``radius`` column: the paper's impactors.
 DEFAULT_RADIUS = 0.01
-#: Density (kg/m³) used only by the order-of-magnitude check of force values.
-_CHECK_RHO0 = 1760.0
-#: Plausible range of ``F / (½ ρ0 V² π R²)`` for forces and of drag coefficients.  The paper's
-#: values span ~0.2 (slender cone) to ~10 (flat-end peak); a value in kN read as N lands
-#: near 1e-3 of that.
-_PLAUSIBLE_RATIO = (0.02, 200.0)
 #: Most data rows in one file.  A calibration has tens to hundreds of tests; the fit's
 #: statistics hold an (rows × rows) matrix (5000 rows: 0.2 GB).
 MAX_ROWS = 5000
@@ -365,12 +364,13 @@ def _validate(path, header, table, problems=None) -> TestSet:
                 bad.append(f"uncertainty {unc:g} is larger than the value {value:g} (over 100 "
                            "%): the row would carry no weight; check its unit (or give '10%')")
                 unc = None
-        half = num("half_angle_deg", required=(nose == "cone"))
+        angled = nose in NOSES and _NOSE_REGISTRY[nose][1]
+        half = num("half_angle_deg", required=angled)
         a_lo, a_hi = validation.HALF_ANGLE_RANGE
-        if nose == "cone" and half is not None and not a_lo <= half <= a_hi:
-            bad.append(f"cone half_angle_deg {half:g} must lie in [{a_lo:g}, {a_hi:g}] degrees; "
-                       + validation.HINTS["half_angle"])
-        if nose in ("flat", "hemisphere") and half not in (None, 0.0):
+        if angled and half is not None and not a_lo <= half <= a_hi:
+            bad.append(f"{nose} half_angle_deg {half:g} must lie in [{a_lo:g}, {a_hi:g}] "
+                       "degrees; " + validation.HINTS["half_angle"])
+        if nose in NOSES and not angled and half not in (None, 0.0):
             bad.append(f"half_angle_deg {half:g} given for a {nose} nose; leave it empty")
         radius = num("radius", required=False) if "radius" in header else None
         radius = DEFAULT_RADIUS if radius is None else radius
@@ -403,23 +403,8 @@ def _validate(path, header, table, problems=None) -> TestSet:
 
 
 def _magnitude_check(quantity, value, velocity, radius):
-    """Order-of-magnitude check: a force far outside ``[0.02, 200] × ½ ρ0 V² π R²`` is almost
-    certainly in the wrong unit (kN, MN) or a typo."""
-    if value <= 0:
-        return [f"{quantity} {value:g} must be > 0 (resistance is positive)"]
-    lo, hi = _PLAUSIBLE_RATIO
-    if quantity == "drag_coefficient":
-        if not lo <= value <= hi:
-            return [f"drag_coefficient {value:g} is implausible (expected {lo:g}..{hi:g}); "
-                    "is it a percentage or a force?"]
-        return []
-    q = 0.5 * _CHECK_RHO0 * velocity**2 * math.pi * radius**2
-    ratio = value / q
-    if lo <= ratio <= hi:
-        return []
-    for unit, factor in (("kN", 1e3), ("MN", 1e6)):
-        if lo <= ratio * factor <= hi:
-            return [f"{quantity} {value:g} N at {velocity:g} m/s looks like it is in {unit} "
-                    f"(expected ~{q:.3g} N scale for R = {radius:g} m); give forces in N"]
-    return [f"{quantity} {value:g} N is implausible at {velocity:g} m/s for R = {radius:g} m "
-            f"(expected {lo * q:.3g}..{hi * q:.3g} N); check the unit and the radius"]
+    """Order-of-magnitude check of one measured value (the observable's own
+    :meth:`~jaxpen.observables.Observable.problem`): a force far outside
+    ``[0.02, 200] × ½ ρ0 V² π R²`` is almost certainly in the wrong unit (kN, MN) or a typo."""
+    problem = OBSERVABLES[quantity].problem(value, velocity, radius)
+    return [] if problem is None else [problem]

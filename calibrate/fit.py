@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxpen.soil import SandParams
+from jaxpen.soil_model import AbstractSoil
 
 from .data import TestSet
 from .model import Model, make_model
@@ -40,28 +41,12 @@ from .model import Model, make_model
 __all__ = ["ParameterSpace", "FitResult", "fit", "residual_function", "DEFAULT_FREE",
            "TRANSFORMS", "StateMismatch", "StateFileError"]
 
-#: The soil constants the calibration fits (the paper's M, n, A, B, G, alpha).
-DEFAULT_FREE = ("M", "n", "A", "B", "G", "alpha")
+#: The soil constants the calibration fits by default (the paper's M, n, A, B, G, alpha).
+DEFAULT_FREE = SandParams.default_free
 
-#: ``name -> ("log", x_ref)`` or ``("logit", lo, hi)``.  ``B``'s upper bound is also capped below
-#: the Hugoniot singularity at ``rho4`` (``1 - B eps4 > 0``) for the base parameters.
-TRANSFORMS = {
-    "rho0": ("log", 1760.0),
-    "M": ("log", 2.1e9),
-    "n": ("logit", 0.5, 5.0),
-    "A": ("log", 500.0),
-    "B": ("logit", 1.0, 4.5),
-    "rho1": ("log", 1860.0),
-    "rho4": ("log", 2150.0),
-    "bezier_a": ("logit", 0.0, 0.5),
-    "bezier_b": ("logit", 0.0, 0.5),
-    "G": ("log", 150e6),
-    "alpha": ("logit", 0.0, 3.0),
-    "cohesion": ("log", 1e5),
-    "c0": ("log", 350.0),
-    "gamma_c": ("logit", 1.0, 20.0),
-    "gamma_p": ("logit", 1.0, 50.0),
-}
+#: ``name -> ("log", x_ref)`` or ``("logit", lo, hi)``: the fitting space of Grigoryan's sand
+#: (each soil model carries its own, ``AbstractSoil.fit_transforms``).
+TRANSFORMS = SandParams.fit_transforms
 
 STATE_FILE = "fit_state.json"
 OPTAX_FILE = "optax_state.npz"
@@ -79,18 +64,22 @@ class ParameterSpace:
     """Map between the free constants (physical units) and the unconstrained vector ``u``.
 
     Args:
-        free: names of the free :class:`SandParams` fields, e.g. ``("M", "n", "A", "B")``.
-        base: the soil whose other fields stay fixed (and the source of ``B``'s cap).
+        free: names of the free constants of the soil model, e.g. ``("M", "n", "A", "B")``
+            (the model's ``fit_transforms`` name the ones it can fit).
+        base: the soil whose other constants stay fixed (default the paper's sand); any
+            :class:`~jaxpen.soil_model.AbstractSoil`.
         bounds: optional overrides ``{name: (lo, hi)}`` (logit) or ``{name: None}`` (log).
     """
 
-    def __init__(self, free: Sequence[str], base: SandParams | None = None,
+    def __init__(self, free: Sequence[str], base: AbstractSoil | None = None,
                  bounds: dict | None = None):
         self.base = SandParams() if base is None else base
+        transforms = type(self.base).fit_transforms
         free = tuple(free)
-        unknown = [f for f in free if f not in TRANSFORMS]
+        unknown = [f for f in free if f not in transforms]
         if unknown:
-            raise ValueError(f"cannot fit {', '.join(unknown)}: choose from {', '.join(TRANSFORMS)}")
+            raise ValueError(f"cannot fit {', '.join(unknown)} of {type(self.base).__name__}: "
+                             f"choose from {', '.join(transforms)}")
         if len(set(free)) != len(free):
             raise ValueError(f"free constants repeated: {','.join(free)}")
         if not free:
@@ -98,13 +87,12 @@ class ParameterSpace:
         self.free = free
         self.specs = {}
         for name in free:
-            spec = TRANSFORMS[name]
+            spec = self.base.fit_transform(name)
             if bounds and name in bounds:
                 b = bounds[name]
                 spec = ("log", float(getattr(self.base, name))) if b is None else ("logit", *b)
-            if name == "B" and spec[0] == "logit":
-                eps4 = 1.0 - float(self.base.rho0) / float(self.base.rho4)
-                spec = ("logit", spec[1], min(spec[2], 0.98 / eps4))
+                if name == "B" and spec[0] == "logit":  # still below the Hugoniot singularity
+                    spec = ("logit", spec[1], min(spec[2], self.base.fit_transform("B")[2]))
             self.specs[name] = spec
 
     def describe(self) -> dict:
@@ -135,15 +123,16 @@ class ParameterSpace:
         """``{name: value}`` (physical units) of the vector ``u``; works on tracers."""
         return {n: self._to_x(n, u[i]) for i, n in enumerate(self.free)}
 
-    def to_params(self, u) -> SandParams:
-        """The full :class:`SandParams` for ``u`` (other fields from ``base``); traceable."""
+    def to_params(self, u) -> AbstractSoil:
+        """The full soil (``base``'s model) for ``u``, other constants from ``base``;
+        traceable."""
         x = self.to_physical(u)
         return eqx.tree_at(lambda p: [getattr(p, n) for n in self.free], self.base,
                            [jnp.asarray(x[n], dtype=jnp.result_type(float)) for n in self.free])
 
-    def to_unconstrained(self, values: dict | SandParams) -> np.ndarray:
-        """``u`` of the physical values (a dict or a SandParams; missing names from ``base``)."""
-        get = (lambda n: getattr(values, n)) if isinstance(values, SandParams) else (
+    def to_unconstrained(self, values: dict | AbstractSoil) -> np.ndarray:
+        """``u`` of the physical values (a dict or a soil; missing names from ``base``)."""
+        get = (lambda n: getattr(values, n)) if isinstance(values, AbstractSoil) else (
             lambda n: values.get(n, getattr(self.base, n)))
         return np.array([self._to_u(n, get(n)) for n in self.free], dtype=float)
 
@@ -214,8 +203,7 @@ class _Evaluator:
     def soil_problems(self, u) -> list[str]:
         """Why the constants at ``u`` are not a usable soil (non-monotone loading curve, ...),
         checked before anything runs; empty when they are."""
-        from jaxpen.soil import params_problems
-        return params_problems(self.space.to_params(jnp.asarray(u)))
+        return self.space.to_params(jnp.asarray(u)).problems()
 
     def unstable_rows(self, r) -> list[str]:
         """Labels of the tests whose residual is not finite (an unstable or NaN run)."""
@@ -245,7 +233,7 @@ class FitResult:
             standard error over 100 %) or below ``rcond × max``, plus any constant whose own
             relative standard error exceeds 100 %; each named by its dominant constants, e.g.
             ``"0.71 G -0.70 M"``.
-        params_soil: the full fitted :class:`SandParams`.
+        params_soil: the full fitted soil (the model of ``base``).
         start: the starting values of the free constants.
         jacobian_u: the Jacobian of the residuals in ``u`` at the answer, (rows, free).
         jacobian_kind: ``"exact"`` (``jacfwd`` at the answer) or ``"broyden"`` (secant-updated
@@ -268,7 +256,7 @@ class FitResult:
     undetermined: list
     chi2_reduced: float
     history: list
-    params_soil: SandParams
+    params_soil: AbstractSoil
     optimizer: str
     model: dict
     skipped: list
@@ -299,8 +287,7 @@ class FitResult:
             "optimizer": self.optimizer, "jacobian": self.jacobian_kind,
             "model": self.model, "skipped_rows": self.skipped,
             "elapsed_s": self.elapsed_s,
-            "all_params": {f: float(getattr(self.params_soil, f))
-                           for f in self.params_soil.__dataclass_fields__},
+            "all_params": self.params_soil.to_dict(),
         }
         start = self.start if start is None else start
         if start is not None:
@@ -363,8 +350,7 @@ def _load_state(path, fingerprint, optimizer, n_free) -> dict:
 
 
 def _fingerprint(tests, model, space, optimizer, options):
-    base = {f: float(getattr(space.base, f)) for f in space.base.__dataclass_fields__
-            if f not in space.free}
+    base = {f: x for f, x in space.base.to_dict().items() if f not in space.free}
     return {"data": tests.fingerprint(), "model": model.describe(), "free": list(space.free),
             "fixed": base, "transforms": space.describe(), "optimizer": optimizer,
             "options": options}
@@ -374,8 +360,8 @@ def _fingerprint(tests, model, space, optimizer, options):
 # The fit
 # ----------------------------------------------------------------------------------------------
 
-def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = DEFAULT_FREE,
-        start: dict | SandParams | None = None, base: SandParams | None = None,
+def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | None = None,
+        start: dict | AbstractSoil | None = None, base: AbstractSoil | None = None,
         optimizer: str = "lm", max_iter: int = 50, state_dir: str | None = None,
         resume: bool = False, progress: bool = True, learning_rate: float = 0.05,
         ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
@@ -387,9 +373,11 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
     Args:
         tests: validated data (:func:`calibrate.load_tests`).
         model: a :class:`Model` or its name (``"analytic"``, ``"piston"``, ``"mpm"``).
-        free: names of the fitted :class:`SandParams` fields.
+        free: names of the fitted constants (default: the soil model's ``default_free``;
+            for Grigoryan's sand M, n, A, B, G, alpha).
         start: starting values of (some of) the free constants; others from ``base``.
-        base: the soil whose non-free constants are kept (default: the paper's sand).
+        base: the soil whose non-free constants are kept, any
+            :class:`~jaxpen.soil_model.AbstractSoil` (default: the paper's sand).
         optimizer: ``"lm"`` (Levenberg–Marquardt), ``"adam"`` or ``"lbfgs"`` (optax).
         max_iter: iterations in all (a resumed fit counts the ones already done).
         state_dir: where the state is saved after each iteration (``None``: not saved).
@@ -432,7 +420,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] = D
     if len(used) == 0:
         raise ValueError(f"model '{model.name}' can predict none of the {len(tests)} rows "
                          f"({skipped[0]['why'] if skipped else ''})")
-    space = ParameterSpace(free, base, bounds)
+    base = SandParams() if base is None else base
+    model.check_soil(base)
+    space = ParameterSpace(type(base).default_free if free is None else free, base, bounds)
     u0 = space.to_unconstrained(start if start is not None else space.base)
     ev = _Evaluator(used, model, space)
 

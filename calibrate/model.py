@@ -46,6 +46,7 @@ import numpy as np
 
 from jaxpen import analytic
 from jaxpen.soil import SandParams
+from jaxpen.soil_model import AbstractSoil
 
 from .data import Measurement, TestSet
 
@@ -58,6 +59,15 @@ class Model(abc.ABC):
     name: str = "model"
     #: whether evaluating on a fine velocity grid (for plots) is cheap
     cheap: bool = True
+    #: the soil models it can predict with (``None``: any :class:`AbstractSoil`)
+    soil_models: tuple[type, ...] | None = None
+
+    def check_soil(self, soil: AbstractSoil) -> None:
+        """``ValueError`` if this model cannot predict with ``soil``'s model."""
+        if self.soil_models is not None and not isinstance(soil, self.soil_models):
+            names = ", ".join(c.__name__ for c in self.soil_models)
+            raise ValueError(f"model '{self.name}' predicts with {names} only (got "
+                             f"{type(soil).__name__}); use the 'mpm' or 'piston' model")
 
     @abc.abstractmethod
     def unsupported(self, m: Measurement) -> str | None:
@@ -69,7 +79,7 @@ class Model(abc.ABC):
         with per-row ``quantities`` (tuple of str) and ``velocities`` (m/s, numpy), compiled
         for the static ``key`` of :meth:`static_key`."""
 
-    def static_key(self, tests: TestSet, params: SandParams):
+    def static_key(self, tests: TestSet, params: AbstractSoil):
         """What of the compiled model depends on the (concrete) constants, hashable: ``None``
         for a model whose structure does not (the MPM model's time step does)."""
         return None
@@ -77,7 +87,7 @@ class Model(abc.ABC):
     def describe(self) -> dict:
         return {"name": self.name}
 
-    def predictor(self, tests: TestSet, key=None) -> Callable[[SandParams], jax.Array]:
+    def predictor(self, tests: TestSet, key=None) -> Callable[[AbstractSoil], jax.Array]:
         """``predict(params) -> values`` (shape ``(len(tests),)``, SI) for supported rows,
         built for the static ``key`` (:meth:`static_key` of the constants it will see).
 
@@ -102,7 +112,7 @@ class Model(abc.ABC):
             parts.append((np.array(idx), fn))
         n = len(tests)
 
-        def predict(params: SandParams) -> jax.Array:
+        def predict(params: AbstractSoil) -> jax.Array:
             out = jnp.zeros(n, dtype=jnp.result_type(float))
             for idx, fn in parts:
                 out = out.at[idx].set(fn(params))
@@ -124,6 +134,7 @@ class AnalyticModel(Model):
     """The paper's analytic relations (see the module docstring)."""
 
     name = "analytic"
+    soil_models = (SandParams,)  # the paper's relations (3.1)-(3.3) are for its sand
 
     def __init__(self, cone_method: str = "refined"):
         self.cone_method = cone_method
@@ -236,10 +247,8 @@ class MPMModel(Model):
     @staticmethod
     def nose(nose_kind, half_angle, radius):
         """The :mod:`jaxpen` nose of a test configuration."""
-        import jaxpen
-        return {"flat": lambda: jaxpen.FlatNose(radius),
-                "hemisphere": lambda: jaxpen.Hemisphere(radius),
-                "cone": lambda: jaxpen.Cone(radius, half_angle)}[nose_kind]()
+        from jaxpen.problems import make_nose
+        return make_nose(nose_kind, radius, half_angle)
 
     def duration(self, nose, velocity: float) -> float:
         """Simulated time a test at ``velocity`` (m/s) needs, s."""
@@ -260,7 +269,7 @@ class MPMModel(Model):
         out.append(np.array(current))
         return out
 
-    def wave_speed_level(self, max_velocity: float, params: SandParams) -> float:
+    def wave_speed_level(self, max_velocity: float, params: AbstractSoil) -> float:
         """The wave speed (m/s) the time step is sized for: the trial soil's fastest wave
         rounded up to the ladder ``1000 m/s × wave_speed_ratio^k``."""
         from jaxpen import analytic
@@ -268,7 +277,7 @@ class MPMModel(Model):
         k = math.ceil(math.log(c / 1000.0) / math.log(self.wave_speed_ratio) - 1e-9)
         return float(1000.0 * self.wave_speed_ratio ** k)
 
-    def static_key(self, tests: TestSet, params: SandParams):
+    def static_key(self, tests: TestSet, params: AbstractSoil):
         """The time-step level of every batch for these (concrete) constants."""
         v_max = max(m.velocity for m in tests)
         return self.wave_speed_level(v_max, params)
@@ -289,21 +298,21 @@ class MPMModel(Model):
 
     def _group_predictor(self, config, quantities, velocities, key=None):
         import jaxpen
-        from jaxpen import signals
+        from jaxpen.observables import OBSERVABLES
         nose_kind, half_angle, radius = config
         nose = self.nose(nose_kind, half_angle, radius)
-        q = np.asarray(quantities)
         width = self.filter_width
         batches = [(vs, self.config(nose_kind, half_angle, radius, vs, wave_speed=key))
                    for vs in self.batches(nose, velocities)]
         unique = np.concatenate([vs for vs, _ in batches])
         inverse = np.array([int(np.flatnonzero(unique == v)[0]) for v in velocities])
 
+        # only the observables these rows need, read from each run by the registry
+        needed = sorted(set(quantities), key=list(OBSERVABLES).index)
+        column = np.array([needed.index(x) for x in quantities])
+
         def quantities_of(result):
-            peak = signals.peak_force(result, width=width)
-            qs = signals.quasi_steady_force(result, width=width)
-            cx = signals.quasi_steady_drag_coefficient(result, width=width)
-            return jnp.stack([peak, qs, cx])
+            return jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
 
         def fn(params):
             parts = []
@@ -314,8 +323,8 @@ class MPMModel(Model):
                 # An unstable run gives NaN: the fit names the test and rejects the step.
                 bad = jnp.any(results.unstable, axis=-1)
                 parts.append(jnp.where(bad[:, None], jnp.nan, values))
-            peak, qs, cx = jnp.concatenate(parts)[inverse].T
-            return jnp.where(q == "peak_force", peak, jnp.where(q == "quasi_steady_force", qs, cx))
+            values = jnp.concatenate(parts)[inverse]  # (rows, needed)
+            return values[np.arange(len(quantities)), column]
 
         return fn
 

@@ -9,6 +9,8 @@ import os
 
 import numpy as np
 
+from jaxpen.observables import OBSERVABLES
+
 from .data import Measurement, TestSet
 from .fit import FitResult
 
@@ -16,8 +18,7 @@ __all__ = ["write_report", "summary_table"]
 
 _UNITS = {"M": "Pa", "A": "m/s", "G": "Pa", "rho0": "kg/m³", "rho1": "kg/m³", "rho4": "kg/m³",
           "cohesion": "Pa", "c0": "m/s"}
-_QUANTITY_UNITS = {"peak_force": ("kN", 1e-3), "quasi_steady_force": ("kN", 1e-3),
-                   "drag_coefficient": ("–", 1.0)}
+_QUANTITY_UNITS = {name: (o.display_unit, o.display_scale) for name, o in OBSERVABLES.items()}
 
 
 def _fmt(x, digits=4):
@@ -199,7 +200,7 @@ def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
     out["plots"] = [os.path.basename(p) for p in paths]
     # Units of everything above: constants (dimensionless where not listed), SI measured values.
     out["units"] = {"params": {n: _UNITS.get(n, "1") for n in out.get("params", {})},
-                    "peak_force": "N", "quasi_steady_force": "N", "drag_coefficient": "1",
+                    **{name: o.unit for name, o in OBSERVABLES.items()},
                     "velocity": "m/s", "residuals": "1 (in units of the stated uncertainty)"}
     tmp = os.path.join(out_dir, "result.json.tmp")
     with open(tmp, "w") as fh:

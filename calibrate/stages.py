@@ -36,9 +36,10 @@ import time
 from typing import Sequence
 
 from jaxpen.soil import SandParams
+from jaxpen.soil_model import AbstractSoil
 
 from .data import TestSet
-from .fit import DEFAULT_FREE, FitResult, StateMismatch, _write_json_atomic, fit
+from .fit import FitResult, StateMismatch, _write_json_atomic, fit
 from .model import Model
 
 __all__ = ["Stage", "StagedFit", "fit_stages"]
@@ -115,7 +116,7 @@ def _fingerprint(tests, stages, free, base):
     return {"data": tests.fingerprint(), "stages": [s.model.describe() for s in stages],
             "max_iter": [s.max_iter for s in stages], "free": list(free),
             "jacobian": [s.jacobian for s in stages],
-            "base": {f: float(getattr(base, f)) for f in base.__dataclass_fields__}}
+            "base": base.to_dict()}
 
 
 def _load_record(path, fingerprint) -> list:
@@ -190,8 +191,8 @@ def _inside_bounds(params: dict, free, base, bounds, verbose) -> dict:
     return out
 
 
-def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DEFAULT_FREE,
-               start: dict | None = None, base: SandParams | None = None,
+def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | None = None,
+               start: dict | None = None, base: AbstractSoil | None = None,
                state_dir: str | None = None, resume: bool = False, progress: bool = True,
                **fit_kwargs) -> StagedFit:
     """Run ``stages`` in order, each from the previous stage's fitted constants.
@@ -199,9 +200,11 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
     Args:
         tests: the data.
         stages: the chain, coarse to fine (at least one).
-        free: fitted constants (the same in every stage).
+        free: fitted constants, the same in every stage (default: the soil model's
+            ``default_free``).
         start: starting values of the first stage.
-        base: the soil of the constants held fixed.
+        base: the soil of the constants held fixed, any
+            :class:`~jaxpen.soil_model.AbstractSoil` (default: the paper's sand).
         state_dir: folder of the stage folders and ``stages.json`` (``None``: nothing saved).
         resume: skip the stages recorded as finished and resume the interrupted one.
         progress: per-iteration progress of every stage.
@@ -214,6 +217,9 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] = DE
         raise ValueError("give at least one stage")
     t0 = time.perf_counter()
     base = SandParams() if base is None else base
+    free = tuple(type(base).default_free if free is None else free)
+    for stage in stages:  # before anything runs
+        stage.model.check_soil(base)
     fingerprint = _fingerprint(tests, stages, free, base)
     record_path = os.path.join(state_dir, STAGES_FILE) if state_dir else None
     done: list = []

@@ -2,7 +2,9 @@
 
 The public API; everything else lives in private or topical modules:
 
-* soil model: :class:`SandParams`, :mod:`jaxpen.soil`;
+* soil models: the interface :class:`AbstractSoil` (:mod:`jaxpen.soil_model`), Grigoryan's
+  sand :class:`SandParams` (:mod:`jaxpen.soil`, the default), :class:`TabulatedSoil` (a tabulated
+  loading curve with Drucker–Prager strength); :func:`load_soil` reads one from JSON;
 * the 2D axisymmetric MPM solver: :class:`SimConfig`, noses, drives, :func:`simulate`,
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
@@ -18,7 +20,7 @@ from ._xla import apply_defaults as _apply_xla_defaults
 
 _apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
 
-from . import analytic, convergence, problems, signals, soil
+from . import analytic, convergence, problems, signals, soil, soil_model
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import SimConfig
 from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
@@ -27,12 +29,14 @@ from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
 from .simulation import Result, UnstableRunError, simulate
 from .soil import SandParams
+from .soil_model import AbstractSoil, load_soil
+from .tabulated_soil import TabulatedSoil
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
     "SimConfig", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
     "NodeBandContact", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
-    "SandParams", "soil", "analytic", "problems", "signals", "convergence",
+    "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",
 ]
 __version__ = "0.1.0"

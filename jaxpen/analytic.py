@@ -9,7 +9,9 @@
   from (3.6) ("refined").
 
 Every function is differentiable with respect to every field of :class:`~jaxpen.soil.SandParams`
-and vmaps over its velocity argument.  Root solves use ``optimistix.root_find`` with
+and vmaps over its velocity argument.  The uniaxial path, the piston shock and the wave-speed bound
+take any soil model (:class:`~jaxpen.soil_model.AbstractSoil`: its loading curve, strength, shear
+modulus and relief slope); the penetration relations (3.1)–(3.3) are the paper's, for its sand.  Root solves use ``optimistix.root_find`` with
 ``optimistix.Bisection``; their derivatives come from the implicit function theorem (optimistix'
 default ``ImplicitAdjoint``), never from unrolling the iterations.
 """
@@ -26,8 +28,9 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from . import soil
+from ._util import is_traced
 from .soil import SandParams
+from .soil_model import AbstractSoil
 
 __all__ = [
     "ShockState",
@@ -51,8 +54,7 @@ _ROOT_ATOL = 1e-11  # kg/m³ (and Pa-free: the unknown is always a density)
 
 
 def _is_concrete(*xs) -> bool:
-    leaves = jax.tree_util.tree_leaves(xs)
-    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+    return not is_traced(*xs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -61,18 +63,17 @@ def _is_concrete(*xs) -> bool:
 
 def _deviator_cap(y, params):
     """Cap on ``q = |s_zz|`` at ``ln(rho/rho0) = y``: ``J2 = 3/4 q² <= k²`` -> ``q <= 2k/sqrt 3``
-    with ``k = yield_shear_stress(p)``, i.e. ``(2/3)(2 alpha p + b)`` without a yield cap; its
-    derivative ``dq_cap/dy`` in closed form; and ``p`` (Pa)."""
+    with ``k = yield_shear_stress(p)`` (Grigoryan's sand: ``(2/3)(2 alpha p + b)`` without a
+    yield cap); its derivative ``dq_cap/dy = (2/sqrt 3) k'(p) f'(rho) rho`` (``k'`` by one
+    forward-mode tangent of the model's strength); and ``p`` (Pa)."""
     rho = params.rho0 * jnp.exp(y)
-    p, dp_drho = soil.loading_curve(rho, params)
-    cap = 2.0 / math.sqrt(3.0) * soil.yield_shear_stress(p, params)
-    raw = 2.0 * params.alpha * p + params.cohesion
-    active = (raw > 0) & (raw / math.sqrt(3.0) < params.yield_cap)
-    dcap = jnp.where(active, (4.0 / 3.0) * params.alpha * dp_drho * rho, 0.0)
-    return cap, dcap, p
+    p, dp_drho = params.loading_curve(rho)
+    k, dk_dp = jax.jvp(params.yield_shear_stress, (p,), (jnp.ones_like(p),))
+    scale = 2.0 / math.sqrt(3.0)
+    return scale * k, scale * dk_dp * dp_drho * rho, p
 
 
-def uniaxial_deviator(rho: ArrayLike, params: SandParams) -> Array:
+def uniaxial_deviator(rho: ArrayLike, params: AbstractSoil) -> Array:
     # (docstring below; the work is jitted once per shape: op-by-op dispatch of the 257-point
     # grid and its refinement would be ~100x slower)
     return _uniaxial_deviator_jit(jnp.asarray(rho, dtype=jnp.result_type(float)), params)[0]
@@ -152,7 +153,7 @@ _uniaxial_deviator_jit = jax.jit(_uniaxial_deviator)
 uniaxial_deviator.__doc__ = _uniaxial_deviator.__doc__
 
 
-def uniaxial_stress(rho: ArrayLike, params: SandParams) -> Array:
+def uniaxial_stress(rho: ArrayLike, params: AbstractSoil) -> Array:
     """Compressive axial stress ``sigma = p + q`` (Pa, compression positive) on the monotonic
     uniaxial-strain loading path from the stress-free state (docs/design.md).
 
@@ -161,11 +162,11 @@ def uniaxial_stress(rho: ArrayLike, params: SandParams) -> Array:
         params: soil constants.
 
     Returns:
-        ``sigma`` with the shape of ``rho``, Pa.  ``p`` is the loading curve
-        :func:`jaxpen.soil.loading_pressure` and ``q = |s_zz|`` is :func:`uniaxial_deviator`.
+        ``sigma`` with the shape of ``rho``, Pa.  ``p`` is the soil model's loading curve and
+        ``q = |s_zz|`` is :func:`uniaxial_deviator`.
     """
     rho = jnp.asarray(rho, dtype=jnp.result_type(float))
-    soil.check_density_if_concrete(rho, params)  # clear error past the Hugoniot's safe strain (concrete only)
+    params.check_density(rho)  # a clear error past the model's density limit (concrete only)
     return _uniaxial_stress_jit(rho, params)
 
 
@@ -223,7 +224,7 @@ def _check_positive(name, value):
 
 def _piston_shock_scalar(u, params):
     lower = params.rho0
-    upper = soil.hugoniot_limit_density(params)
+    upper = params.density_limit()
     rho = _bisect_root(_rayleigh_residual, lower, upper, (u, params))
     # the stress from the Rayleigh line itself, sigma = U² rho0 rho / (rho - rho0): equal to
     # sigma(rho) at the root (to ~1e-14 relative), identically so along the solution, hence with
@@ -233,35 +234,37 @@ def _piston_shock_scalar(u, params):
                       particle_velocity=jnp.asarray(u, dtype=rho.dtype) + 0.0 * rho)
 
 
-def piston_shock(velocity: ArrayLike, params: SandParams) -> ShockState:
-    """Shock driven by a piston at constant ``velocity`` (m/s, > 0) into sand at rest.
+def piston_shock(velocity: ArrayLike, params: AbstractSoil) -> ShockState:
+    """Shock driven by a piston at constant ``velocity`` (m/s, > 0) into soil at rest.
 
     Solves ``sigma(rho) (1/rho0 - 1/rho) = U²`` (the paper's (3.6) with ``u0 = sigma0 = 0``) for
-    the density behind the shock by bisection on ``[rho0, hugoniot_limit_density]`` (the residual
-    is increasing in ``rho``), then ``D = sigma / (rho0 U)``.
+    the density behind the shock by bisection on ``[rho0, params.density_limit()]`` (the
+    residual is increasing in ``rho`` for a loading curve that is convex enough to carry a
+    single shock), then ``D = sigma / (rho0 U)``.
 
     Args:
         velocity: piston speed ``U``, m/s, scalar or any shape (vmapped element-wise).
-        params: soil constants (a single, unbatched ``SandParams``).
+        params: the soil model with its constants (a single, unbatched one).
 
     Returns:
         :class:`ShockState` with fields of the shape of ``velocity``.
 
     Raises:
         ValueError: (concrete inputs only) ``velocity <= 0``, or a shock density past the
-            Hugoniot's safe strain ``0.95/B`` (where the soil model switches to its limiter).
+            model's density limit (Grigoryan's sand: the Hugoniot's safe strain ``0.95/B``,
+            where it switches to its limiter; a tabulated soil: the last tabulated density).
     """
     u = jnp.asarray(velocity, dtype=jnp.result_type(float))
     _check_positive("velocity", u)
     if _is_concrete(u, params) and u.size:
-        lim = soil.hugoniot_limit_density(params)
+        lim = params.density_limit()
         sig_lim = _uniaxial_stress_jit(lim, params)  # jitted: eager dispatch costs ~1 s
         u_max = float(jnp.sqrt(sig_lim * (1.0 / params.rho0 - 1.0 / lim)))
         if float(jnp.max(u)) >= u_max:
             raise ValueError(
-                f"piston speed {float(jnp.max(u)):g} m/s drives the sand past the Hugoniot's safe "
-                f"strain (rho = {float(lim):.1f} kg/m^3, reached at U = {u_max:.1f} m/s); lower "
-                "the velocity or B")
+                f"piston speed {float(jnp.max(u)):g} m/s drives the soil past its density limit "
+                f"(rho = {float(lim):.1f} kg/m^3, reached at U = {u_max:.1f} m/s): "
+                f"{params.density_limit_hint()}")
     out = _piston_shock_batch(u.reshape(-1), params)
     return jax.tree_util.tree_map(lambda a: a.reshape(u.shape), out)
 
@@ -270,16 +273,18 @@ _piston_shock_batch = jax.jit(jax.vmap(_piston_shock_scalar, in_axes=(0, None)))
 
 
 @functools.lru_cache(maxsize=64)
-def default_max_wave_speed(max_velocity: float) -> float:
-    """:func:`max_wave_speed` of the paper's sand (cached per velocity, m/s)."""
-    return max_wave_speed(float(max_velocity), SandParams())
+def default_max_wave_speed(max_velocity: float, model: type = SandParams) -> float:
+    """:func:`max_wave_speed` of a soil model's default constants (default: the paper's
+    sand), cached per velocity and model, m/s."""
+    return max_wave_speed(float(max_velocity), model())
 
 
-def max_wave_speed(max_velocity: float, params: SandParams | None = None) -> float:
-    """The fastest wave in sand struck by a body at up to ``max_velocity`` (m/s), m/s.
+def max_wave_speed(max_velocity: float, params: AbstractSoil | None = None) -> float:
+    """The fastest wave in soil struck by a body at up to ``max_velocity`` (m/s), m/s.
 
     The P-wave of the relief branch just behind a piston shock at ``max_velocity``:
-    ``sqrt(c0² + gamma_c² f'(rho*) + 4G / (3 rho*))`` (unloading bulk slope of
+    ``sqrt(params.relief_slope(rho*) + 4G / (3 rho*))`` (Grigoryan's sand:
+    ``c0² + gamma_c² f'(rho*)``, the unloading bulk slope of
     :func:`jaxpen.soil.two_segment_unloading` at the turning point, plus shear).  The shock
     density ``rho*`` is taken without strength, which puts it higher (a bound from above).
     Every explicit solver of the project sizes its time step with this one function.
@@ -289,15 +294,15 @@ def max_wave_speed(max_velocity: float, params: SandParams | None = None) -> flo
 
     Args:
         max_velocity: body speed, m/s (> 0).
-        params: soil constants (default the paper's sand).
+        params: the soil model with its constants (default the paper's sand).
     """
     params = SandParams() if params is None else params
     with jax.ensure_compile_time_eval():
         rho0 = float(params.rho0)
-        top = float(soil.hugoniot_limit_density(params))
+        top = float(params.density_limit())
 
         def residual(rho):  # Rayleigh line of the strength-free shock, increasing in rho
-            p = np.asarray(soil.loading_pressure(jnp.asarray(rho), params), dtype=float)
+            p = np.asarray(params.loading_curve(jnp.asarray(rho))[0], dtype=float)
             return p * (1.0 / rho0 - 1.0 / rho) - float(max_velocity) ** 2
 
         lo, hi = rho0, top * (1.0 - 1e-6)
@@ -306,18 +311,19 @@ def max_wave_speed(max_velocity: float, params: SandParams | None = None) -> flo
             g = residual(grid)
             k = int(np.argmax(g > 0))
             if k == 0:
-                raise ValueError(f"no shock state below the Hugoniot limit for "
-                                 f"{float(max_velocity):g} m/s; lower the velocity or B")
+                raise ValueError(f"no shock state below the density limit of "
+                                 f"{type(params).__name__} for {float(max_velocity):g} m/s: "
+                                 f"{params.density_limit_hint()}")
             lo, hi = grid[k - 1], grid[k]
         rho_s = 0.5 * (lo + hi)
-        slope = float(np.asarray(soil.loading_slope(jnp.asarray(rho_s), params)))
-        c0, gamma_c, G = (float(params.c0), float(params.gamma_c), float(params.G))
-    return float(np.sqrt(c0**2 + gamma_c**2 * slope + 4.0 * G / (3.0 * rho_s)))
+        relief = float(np.asarray(params.relief_slope(jnp.asarray(rho_s))))
+        G = float(params.G)
+    return float(np.sqrt(relief + 4.0 * G / (3.0 * rho_s)))
 
 
 def _loading_residual(rho, args):
     p_target, params = args
-    return soil.loading_curve(rho, params)[0] - p_target
+    return params.loading_curve(rho)[0] - p_target
 
 
 def loading_density(pressure: ArrayLike, params: SandParams) -> Array:
@@ -329,7 +335,7 @@ def loading_density(pressure: ArrayLike, params: SandParams) -> Array:
     p = jnp.asarray(pressure, dtype=jnp.result_type(float))
     _check_positive("pressure", p)
     if _is_concrete(p, params) and p.size:
-        p_lim = float(soil.loading_pressure(soil.hugoniot_limit_density(params), params))
+        p_lim = float(params.loading_curve(params.density_limit())[0])
         if float(jnp.max(p)) >= p_lim:
             raise ValueError(f"pressure {float(jnp.max(p)):g} Pa is past the Hugoniot's safe "
                              f"strain (p = {p_lim:g} Pa); lower the velocity or B")
@@ -338,7 +344,7 @@ def loading_density(pressure: ArrayLike, params: SandParams) -> Array:
 
 
 def _loading_density_scalar(p, params):
-    return _bisect_root(_loading_residual, params.rho0, soil.hugoniot_limit_density(params),
+    return _bisect_root(_loading_residual, params.rho0, params.density_limit(),
                         (p, params))
 
 

@@ -19,6 +19,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._util import safe_sqrt as _safe_sqrt
+
 __all__ = ["AbstractNose", "FlatNose", "Hemisphere", "Cone", "Ogive", "Profile"]
 
 # The cylinder behind the head is a segment this many radii long (a stand-in for infinity).
@@ -29,12 +31,6 @@ def _floating(x):
     """``x`` as a JAX array of its own floating dtype (float32 stays float32; a Python number
     or an integer array takes the default float)."""
     return jnp.asarray(x, dtype=jnp.result_type(x, float))
-
-
-def _safe_sqrt(x):
-    """``sqrt(x)`` with a finite (zero) gradient at ``x = 0`` (double-where)."""
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def _polyline_sdf_normal(r, zeta, pts_r, pts_z, inside):

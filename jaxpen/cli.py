@@ -27,6 +27,8 @@ import sys
 import time
 
 from . import validation
+from .observables import OBSERVABLES
+from .problems import NOSES
 
 __all__ = ["main"]
 
@@ -38,8 +40,8 @@ OUTPUT_INTERVAL = 1e-6
 #: SI unit of every number the commands write ("1": dimensionless).
 UNITS = {
     "half_angle_deg": "deg", "radius": "m", "velocity": "m/s", "mass": "kg", "friction": "1",
-    "cells_per_radius": "1", "duration": "s", "filter_width": "s", "peak_force": "N",
-    "peak_force_hard": "N", "quasi_steady_force": "N", "drag_coefficient": "1",
+    "cells_per_radius": "1", "duration": "s", "filter_width": "s",
+    **{name: o.unit for name, o in OBSERVABLES.items()}, "peak_force_hard": "N",
     "peak_to_quasi_steady": "1", "max_cfl": "1", "unstable": "bool",
     "quasi_steady_reached": "bool", "wall_time_s": "s", "rod_force_peak": "N",
     "quasi_steady_force_3_1": "N", "peak_force_piston_shock": "N",
@@ -66,7 +68,7 @@ def _velocity_list(text):
 
 def _common(p):
     num = validation.arg_number
-    p.add_argument("--nose", choices=("flat", "hemisphere", "cone"), default="flat")
+    p.add_argument("--nose", choices=tuple(NOSES), default="flat")
     hints = validation.HINTS
     p.add_argument("--half-angle", type=num(*validation.HALF_ANGLE_RANGE, unit="deg",
                                             hint=hints["half_angle"]),
@@ -95,6 +97,10 @@ def _common(p):
                    help="body-soil contact: penalty forces on the particles (default), the node "
                         "band of earlier versions, or nodes engaged by the particles' gap "
                         "(docs/contact.md)")
+    p.add_argument("--soil", metavar="FILE.json",
+                   help='the soil: a JSON object {"model": "grigoryan" | "tabulated", constant: '
+                        'value, ...} (unnamed constants take the model\'s defaults; default: the '
+                        "paper's sand); see docs/design.md")
     p.add_argument("--float32", action="store_true", help="single precision (faster)")
     p.add_argument("--force", action="store_true",
                    help="run even above the memory budget "
@@ -170,10 +176,12 @@ def _check_args(args):
 def _prepare(args, velocities, snapshot_times=()):
     """The run's config and soil, every check done and the cost printed (``ValueError``)."""
     from .soil import SandParams
+    from .soil_model import load_soil
 
     _check_args(args)
-    cfg = _config(args, max_velocity=max(velocities), snapshot_times=snapshot_times)
-    params = SandParams()
+    params = load_soil(args.soil) if args.soil else SandParams()
+    cfg = _config(args, max_velocity=max(velocities), snapshot_times=snapshot_times,
+                  soil=params)
     validation.check_run(cfg, params, velocities, args.friction)
     cost = validation.estimate_cost(cfg, batch=len(velocities))
     print(f"estimate: {cost.summary()}")
@@ -197,46 +205,59 @@ _CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
              "detected": "ParticleDetectedNodeContact"}
 
 
-def _config(args, max_velocity, snapshot_times=()):
+def _config(args, max_velocity, snapshot_times=(), soil=None):
     from . import contact, problems
     from .drives import ConstantVelocity, FreeFlight
-    from .rod import MeasuringRod
 
     drive = {"constant": lambda: ConstantVelocity(), "free": lambda: FreeFlight(args.mass),
-             "rod": lambda: MeasuringRod(radius=args.radius),
-             "soft-rod": lambda: MeasuringRod(radius=args.radius, yield_stress=0.3e9)}[args.drive]()
+             "rod": lambda: problems.make_rod("steel", args.radius),
+             "soft-rod": lambda: problems.make_rod("soft", args.radius)}[args.drive]()
     nose = problems.make_nose(args.nose, args.radius, args.half_angle)
     # the presets' geometry, with the drive chosen here (any SimConfig field overrides)
     return problems.constant_rate(nose, drive=drive, cells_per_radius=args.cells_per_radius,
                                   duration=args.duration, max_velocity=max_velocity,
                                   snapshot_times=tuple(snapshot_times),
                                   contact=getattr(contact, _CONTACTS[args.contact])(),
-                                  dtype="float32" if args.float32 else "float64")
+                                  dtype="float32" if args.float32 else "float64",
+                                  wave_speed=_wave_speed(soil, max_velocity))
+
+
+def _wave_speed(soil, max_velocity):
+    """``SimConfig.wave_speed`` for a soil read from ``--soil``: its own bound (``None``, the
+    default sand's, for the default sand)."""
+    from . import analytic
+    from .soil import SandParams
+
+    if soil is None or (type(soil) is SandParams and soil.to_dict() == SandParams().to_dict()):
+        return None
+    return analytic.max_wave_speed(max_velocity, soil)
 
 
 def _measure(result, width):
-    """Peak (smooth and hard), quasi-steady force and quasi-steady Cx of one Result."""
-    from . import signals
+    """Every registered observable of one Result (:data:`jaxpen.observables.OBSERVABLES`), plus
+    the hard (unfiltered-maximum) peak, ``{name: value}`` in SI units."""
+    from . import observables, signals
 
-    kw = {} if width is None else {"width": width}
-    peak = signals.peak_force(result, **kw)
-    peak_hard = signals.peak_force(result, hard=True, **kw)
-    qs = signals.quasi_steady_force(result, **kw)
-    cx = signals.quasi_steady_drag_coefficient(result, **kw)
-    return peak, peak_hard, qs, cx
+    width = signals.DEFAULT_FILTER_WIDTH if width is None else width
+    return {**observables.read_all(result, width),
+            "peak_force_hard": signals.peak_force(result, hard=True, width=width)}
 
 
 def _analytic(args, velocity, params):
     """The paper's estimates for this nose at ``velocity`` (m/s); plain floats."""
     from . import analytic
 
+    from .soil import SandParams
+
     out = {}
-    if args.nose in ("flat", "hemisphere"):
-        out["quasi_steady_force_3_1"] = float(
-            analytic.quasi_steady_force(velocity, args.nose, params, radius=args.radius))
     if args.nose == "flat":
         out["peak_force_piston_shock"] = float(
             analytic.piston_shock(velocity, params).stress * math.pi * args.radius**2)
+    if not isinstance(params, SandParams):
+        return out  # (3.1)-(3.3) are the paper's relations for its sand
+    if args.nose in ("flat", "hemisphere"):
+        out["quasi_steady_force_3_1"] = float(
+            analytic.quasi_steady_force(velocity, args.nose, params, radius=args.radius))
     if args.nose == "cone":
         for method in ("seed", "refined"):
             out[f"drag_coefficient_{method}"] = float(
@@ -254,7 +275,9 @@ def _run_simulate(args):
     cfg, params, (analytic,), (reached,) = _prepare(args, [args.velocity], times)
     started = time.perf_counter()
     result = simulate(cfg, params, args.velocity, args.friction, progress=True)
-    peak, peak_hard, qs, cx = (float(x) for x in _measure(result, args.filter_width))
+    measured = {k: float(x) for k, x in _measure(result, args.filter_width).items()}
+    peak, peak_hard = measured["peak_force"], measured["peak_force_hard"]
+    qs, cx = measured["quasi_steady_force"], measured["drag_coefficient"]
     elapsed = time.perf_counter() - started
     unstable = bool(np.asarray(result.unstable).any())
     width = args.filter_width or signals.DEFAULT_FILTER_WIDTH
@@ -264,11 +287,10 @@ def _run_simulate(args):
         "mass": args.mass if args.drive == "free" else None,
         "friction": args.friction, "cells_per_radius": args.cells_per_radius,
         "duration": args.duration, "filter_width": width,
-        "peak_force": peak, "peak_force_hard": peak_hard, "quasi_steady_force": qs,
-        "drag_coefficient": cx, "peak_to_quasi_steady": peak / qs if qs else None,
+        **measured, "peak_to_quasi_steady": peak / qs if qs else None,
         "quasi_steady_reached": reached,
         "max_cfl": float(np.max(np.asarray(result.max_cfl))), "unstable": unstable,
-        "wall_time_s": elapsed, "analytic": analytic,
+        "wall_time_s": elapsed, "analytic": analytic, "soil": params.to_dict(),
     }
     if result.rod_force is not None:
         record["rod_force_peak"] = float(np.max(np.asarray(result.rod_force)))
@@ -337,13 +359,12 @@ def _run_sweep(args):
 
     started = time.perf_counter()
     results = jax.vmap(lambda v: simulate(cfg, params, v, args.friction))(jnp.asarray(velocities))
-    peak, peak_hard, qs, cx = (np.asarray(x) for x in jax.vmap(lambda r: _measure(r, width))(results))
+    measured = {k: np.asarray(x) for k, x in jax.vmap(lambda r: _measure(r, width))(results).items()}
     unstable = np.asarray(results.unstable).any(axis=-1)
     elapsed = time.perf_counter() - started
     rows = []
     for i, v in enumerate(velocities):
-        row = {"velocity": v, "peak_force": float(peak[i]), "peak_force_hard": float(peak_hard[i]),
-               "quasi_steady_force": float(qs[i]), "drag_coefficient": float(cx[i]),
+        row = {"velocity": v, **{k: float(x[i]) for k, x in measured.items()},
                "quasi_steady_reached": reached[i], "unstable": bool(unstable[i])}
         row.update(analytic[i])
         rows.append(row)

@@ -1,10 +1,10 @@
 """1D explicit Lagrangian column in uniaxial strain (docs/design.md, "The 1D verification column"): a piston driven into sand.
 
 A staggered von Neumann–Richtmyer scheme: node positions and velocities (leapfrog, velocities at
-half steps), cell-centred soil state (density, maximum density ``rho_max``, deviator).  The soil
-model is :mod:`jaxpen.soil`: pressure on the loading / relief branch with the ``rho_max``
-history, the Jaumann deviator update (no spin in 1D) and radial return onto
-``yield_shear_stress``.  Shocks are captured with a linear + quadratic artificial bulk viscosity
+half steps), cell-centred soil state (density, the soil model's history, deviator).  The soil
+model is any :class:`~jaxpen.soil_model.AbstractSoil` (default Grigoryan's sand): pressure on
+the loading / relief branch from its history (``compress``), the Jaumann deviator update (no
+spin in 1D) and radial return onto its strength (``deviator_update``).  Shocks are captured with a linear + quadratic artificial bulk viscosity
 acting on compression only.
 
 Geometries (``geometry=``):
@@ -16,8 +16,8 @@ Geometries (``geometry=``):
 * ``"spherical"``: radial motion; both hoop components equal (the ``s_zz`` slot of the deviator
   holds the second hoop component ``s_phiphi``).  Per steradian.
 
-Time step: fixed, ``dt = cfl * dx / c_max`` with ``c_max`` a static estimate (default sand, the
-largest piston speed ``max_velocity``; see :func:`time_step`), so that ``dt`` and the step count
+Time step: fixed, ``dt = cfl * dx / c_max`` with ``c_max`` a static estimate (the soil model's
+default constants at the largest piston speed ``max_velocity``; see :func:`time_step`), so that ``dt`` and the step count
 never depend on traced values and jit / vmap / jvp / finite differences all see the same scheme.
 The largest Courant number actually met is returned (``ColumnResult.max_courant``) and a warning
 is raised when a concrete run breaks CFL.
@@ -36,8 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from . import soil
 from .soil import SandParams
+from ._util import is_traced, safe_sqrt
+from .soil_model import AbstractSoil
 
 __all__ = ["ColumnConfig", "ColumnResult", "piston", "time_step", "front_position",
            "plateau_mean"]
@@ -116,7 +117,7 @@ class _State(eqx.Module):
     x: Array        # node positions (N+1,)
     v: Array        # node velocities at the previous half step (N+1,)
     s: Array        # deviators (N, 4)
-    rho_max: Array  # (N,)
+    history: object  # the soil model's history variables (a pytree), leading axis N
     t_axial: Array  # total axial / radial stress, tension positive (N,)
     t_hoop: Array   # total hoop stress, tension positive (N,)
     impulse: Array  # ()
@@ -127,22 +128,22 @@ class _State(eqx.Module):
 # Static time step
 # ----------------------------------------------------------------------------------------------
 
-def _max_wave_speed(max_velocity: float) -> float:
-    """:func:`jaxpen.analytic.default_max_wave_speed`: the default sand's bound, m/s."""
-    from .analytic import default_max_wave_speed  # local import: analytic is not needed otherwise
-    return default_max_wave_speed(max_velocity)
-
-
 def time_step(dx: float, *, cfl: float = 0.5, max_velocity: float = 500.0,
               max_wave_speed: float | None = None, linear_viscosity: float = 1.0,
-              quadratic_viscosity: float = 2.0) -> float:
+              quadratic_viscosity: float = 2.0, model: type = SandParams) -> float:
     """Fixed time step (s) for cells of size ``dx`` (m).
 
     ``dt = cfl * dx / (c (1 + c_l) + 2 c_q U_max)``: the elastic speed ``c`` (``max_wave_speed``,
-    default :func:`_max_wave_speed` of the default sand at ``max_velocity``) plus the usual
-    von Neumann–Richtmyer allowance for the viscous terms, with ``|du| <= U_max`` across a cell.
+    default :func:`jaxpen.analytic.default_max_wave_speed` of the soil ``model``'s default
+    constants at ``max_velocity``) plus the usual von Neumann–Richtmyer allowance for the
+    viscous terms, with ``|du| <= U_max`` across a cell.  The default never depends on the
+    constants of a run, so finite differences in them see one scheme.
     """
-    c = _max_wave_speed(float(max_velocity)) if max_wave_speed is None else float(max_wave_speed)
+    if max_wave_speed is None:
+        from .analytic import default_max_wave_speed  # analytic is not needed otherwise
+        c = default_max_wave_speed(float(max_velocity), model)
+    else:
+        c = float(max_wave_speed)
     return cfl * dx / (c * (1.0 + linear_viscosity) + 2.0 * quadratic_viscosity * max_velocity)
 
 
@@ -174,13 +175,12 @@ def _nodal_forces(x, t_axial, t_hoop, k):
     return x**k * (right - left) + jnp.concatenate([half, pad]) + jnp.concatenate([pad, half])
 
 
-def _cell_update(cfg: ColumnConfig, params: SandParams, x_old, x_new, s, rho_max, mass):
+def _cell_update(cfg: ColumnConfig, params: AbstractSoil, x_old, x_new, s, history, mass):
     """Soil update of every cell over one step: density, history, deviator, viscosity."""
     k = _GEOMETRY_POWER[cfg.geometry]
     vol_old, vol_new = _volumes(x_old, k), _volumes(x_new, k)
     rho = mass / vol_new
-    rho_max = jnp.maximum(rho_max, rho)
-    p, slope = soil._pressure_and_slope(rho, rho_max, params, soil.two_segment_unloading)
+    p, slope, history = params.compress(rho, history)
 
     # logarithmic strain increments (exact for a constant rate over the step): in planar
     # geometry d ln(width) = -d ln(rho), so s_zz follows dq = (4/3) G d ln(rho) exactly, as in
@@ -197,13 +197,13 @@ def _cell_update(cfg: ColumnConfig, params: SandParams, x_old, x_new, s, rho_max
         d_zz = d_hoop if k == 2 else zero
     grad = jnp.stack([jnp.stack([d_rr, zero], -1), jnp.stack([zero, d_zz], -1)], -2)
     # dt = 1 with increments in place of rates: the update is linear in dt * D (no spin).
-    s = soil.deviator_update(s, grad, d_tt, 1.0, params, p=p)
+    s = params.deviator_update(s, grad, d_tt, 1.0, p=p)
 
     # artificial bulk viscosity on compression only: du = width * d ln(V) / dt
     dlnv = jnp.log(vol_new / vol_old)
     du = width_new * dlnv / cfg.dt
     comp = du < 0
-    c_bulk = jnp.sqrt(jnp.where(slope > 0, slope, 1.0)) * (slope > 0)
+    c_bulk = safe_sqrt(slope)
     q_visc = jnp.where(comp, rho * (cfg.quadratic_viscosity * du**2
                                     + cfg.linear_viscosity * c_bulk * jnp.abs(du)), 0.0)
 
@@ -211,10 +211,10 @@ def _cell_update(cfg: ColumnConfig, params: SandParams, x_old, x_new, s, rho_max
     t_axial = -(p + q_visc) + s[:, axial]
     t_hoop = -(p + q_visc) + s[:, 2]
     # Courant number: elastic (bulk + shear) speed plus the viscous allowance
-    c_el = jnp.sqrt(jnp.maximum(slope, 0.0) + 4.0 * params.G / (3.0 * rho))
+    c_el = safe_sqrt(jnp.maximum(slope, 0.0) + 4.0 * params.G / (3.0 * rho))
     c_eff = c_el * (1.0 + cfg.linear_viscosity) + 2.0 * cfg.quadratic_viscosity * jnp.abs(du)
     courant = jnp.max(c_eff * cfg.dt / width_new)
-    return s, rho_max, t_axial, t_hoop, rho, courant
+    return s, history, t_axial, t_hoop, rho, courant
 
 
 def _step(cfg: ColumnConfig, params, node_mass, cell_mass, u_now, state: _State):
@@ -224,10 +224,10 @@ def _step(cfg: ColumnConfig, params, node_mass, cell_mass, u_now, state: _State)
     v = v.at[0].set(u_now).at[-1].set(0.0)  # piston; rigid far wall
     face = -state.t_axial[0]
     x_new = state.x + cfg.dt * v
-    s, rho_max, t_axial, t_hoop, _, courant = _cell_update(
-        cfg, params, state.x, x_new, state.s, state.rho_max, cell_mass)
+    s, history, t_axial, t_hoop, _, courant = _cell_update(
+        cfg, params, state.x, x_new, state.s, state.history, cell_mass)
     impulse = state.impulse + cfg.dt * face * state.x[0] ** k
-    new = _State(x=x_new, v=v, s=s, rho_max=rho_max, t_axial=t_axial, t_hoop=t_hoop,
+    new = _State(x=x_new, v=v, s=s, history=history, t_axial=t_axial, t_hoop=t_hoop,
                  impulse=impulse, courant=jnp.maximum(state.courant, courant))
     return new, face
 
@@ -249,7 +249,7 @@ def _node_masses(cell_mass):
 
 @eqx.filter_jit
 def _run(cfg: ColumnConfig, velocity, velocity_after, change_step, snapshot_steps,
-         params: SandParams):
+         params: AbstractSoil):
     k = _GEOMETRY_POWER[cfg.geometry]
     dtype = jnp.result_type(float)
     r0 = cfg.inner_radius if k else 0.0
@@ -263,7 +263,7 @@ def _run(cfg: ColumnConfig, velocity, velocity_after, change_step, snapshot_step
     v0 = jnp.zeros_like(x0).at[0].set(velocity)
     zeros = jnp.zeros((cfg.cells,), dtype)
     state = _State(x=x0, v=v0, s=jnp.zeros((cfg.cells, 4), dtype),
-                   rho_max=jnp.full((cfg.cells,), params.rho0, dtype) + zeros,
+                   history=params.initial_history(jnp.full((cfg.cells,), params.rho0, dtype) + zeros),
                    t_axial=zeros, t_hoop=zeros, impulse=jnp.zeros((), dtype),
                    courant=jnp.zeros((), dtype))
     initial_mass = jnp.sum(cell_mass)
@@ -296,7 +296,7 @@ def _run(cfg: ColumnConfig, velocity, velocity_after, change_step, snapshot_step
                         max_courant=state.courant, dt=cfg.dt)
 
 
-def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int = 200,
+def piston(velocity: ArrayLike, params: AbstractSoil | None = None, *, cells: int = 200,
            length: float = 0.1, duration: float = 50e-6, geometry: str = "planar",
            inner_radius: float = 0.01, cfl: float = 0.5, max_velocity: float = 500.0,
            max_wave_speed: float | None = None, linear_viscosity: float = 1.0,
@@ -307,7 +307,7 @@ def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int 
     Args:
         velocity: piston speed ``U``, m/s (> 0 into the sand), scalar; may be traced
             (jit / vmap / jvp).
-        params: soil constants (default sand if ``None``); may be traced.
+        params: the soil model with its constants (default sand if ``None``); may be traced.
         cells: number of cells (static).
         length: column length, m (static).  The far end is a rigid wall: keep ``duration`` short
             enough that no wave reaches it.
@@ -317,7 +317,8 @@ def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int 
         cfl: Courant safety factor of :func:`time_step`.
         max_velocity: largest piston speed the time step must allow for, m/s (static; the run is
             not checked against ``velocity`` itself, which may be traced).
-        max_wave_speed: override of the static wave-speed estimate, m/s.
+        max_wave_speed: override of the static wave-speed estimate, m/s (default: that of
+            the soil model's default constants, :func:`time_step`).
         linear_viscosity, quadratic_viscosity: ``c_l``, ``c_q`` of the bulk viscosity
             ``Q = rho (c_q du² + c_l c |du|)`` on compressing cells (``du`` the velocity jump
             across the cell, ``c`` the bulk sound speed).  Defaults 1.0 and 2.0.  The linear term is
@@ -340,7 +341,7 @@ def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int 
     if not (length > 0 and duration > 0 and inner_radius > 0):
         raise ValueError("length, duration and inner_radius must be > 0 (m, s, m)")
     params = SandParams() if params is None else params
-    if not isinstance(velocity, jax.core.Tracer):
+    if not is_traced(velocity):
         u = np.asarray(velocity)
         if u.ndim:
             raise ValueError("velocity must be a scalar (vmap piston for a sweep)")
@@ -351,7 +352,8 @@ def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int 
                              "m/s used for the time step; raise max_velocity")
     dx = float(length) / int(cells)
     dt = time_step(dx, cfl=cfl, max_velocity=max_velocity, max_wave_speed=max_wave_speed,
-                   linear_viscosity=linear_viscosity, quadratic_viscosity=quadratic_viscosity)
+                   linear_viscosity=linear_viscosity, quadratic_viscosity=quadratic_viscosity,
+                   model=type(params))
     steps = int(math.ceil(duration / dt))
     if snapshot_times is None:
         snapshot_times = tuple(duration * f for f in (0.25, 0.5, 0.75, 1.0))
@@ -366,7 +368,7 @@ def piston(velocity: ArrayLike, params: SandParams | None = None, *, cells: int 
     # arrays, not Python floats: filter_jit would treat a float as static and recompile
     result = _run(cfg, jnp.asarray(velocity, dtype), jnp.asarray(velocity_after, dtype),
                   jnp.asarray(change_step), jnp.asarray(snap_steps), params)
-    if not isinstance(result.max_courant, jax.core.Tracer):
+    if not is_traced(result.max_courant):
         cmax = float(result.max_courant)
         if not cmax <= 1.0:
             warnings.warn(f"column run broke CFL (Courant number {cmax:.2f} > 1): raise "

@@ -15,7 +15,6 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from . import soil
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .contact import AbstractContact, ParticlePenalty

@@ -29,7 +29,6 @@ and forces of particles and nodes are per radian (kg/rad, N/rad), as everywhere 
 
 from __future__ import annotations
 
-import abc
 import functools
 from typing import NamedTuple
 

@@ -20,32 +20,53 @@ from .config import SimConfig
 from .drives import ConstantVelocity, FreeFlight
 from .rod import MeasuringRod
 
-__all__ = ["make_nose", "inverse_experiment", "constant_rate", "free_flight", "PAPER_RADIUS"]
+__all__ = ["make_nose", "make_rod", "inverse_experiment", "constant_rate", "free_flight",
+           "PAPER_RADIUS", "NOSES", "RODS"]
 
 #: The paper's impactors are 20 mm in diameter.
 PAPER_RADIUS = 0.01
 
-_NOSES = ("flat", "hemisphere", "cone")
+#: The named noses of the commands and the calibration's data files: ``name -> (make, takes a
+#: half-angle)``, ``make(radius m, half_angle_deg) -> nose``.  One registry: the command-line
+#: choices, the CSV reader and the calibration models all read it.
+NOSES = {
+    "flat": (lambda radius, half_angle_deg: FlatNose(radius), False),
+    "hemisphere": (lambda radius, half_angle_deg: Hemisphere(radius), False),
+    "cone": (lambda radius, half_angle_deg: Cone(radius, half_angle_deg), True),
+}
+
+#: The paper's measuring rods by name: ``name -> {MeasuringRod field: value}`` (``radius`` is
+#: the nose's).  Steel (E = 200 GPa, yield 1.8 GPa) and its 0.3 GPa yield variant.
+RODS = {
+    "steel": {},
+    "soft": {"yield_stress": 0.3e9},
+}
 
 
 def make_nose(nose: str | AbstractNose = "flat", radius: float = PAPER_RADIUS,
               half_angle_deg: float = 30.0) -> AbstractNose:
-    """A nose from its name (``"flat"``, ``"hemisphere"``, ``"cone"``) or pass one through.
+    """A nose from its name in :data:`NOSES` (``"flat"``, ``"hemisphere"``, ``"cone"``) or
+    pass one through.
 
     ``half_angle_deg`` is the cone's half-angle (the paper's apertures 2β = 60°, 100° are 30°,
     50°).
     """
     if isinstance(nose, AbstractNose):
         return nose
-    name = str(nose).lower()
-    if name == "flat":
-        return FlatNose(radius)
-    if name == "hemisphere":
-        return Hemisphere(radius)
-    if name == "cone":
-        return Cone(radius, half_angle_deg)
-    raise ValueError(f"unknown nose {nose!r}; use one of {', '.join(_NOSES)} or a jaxpen nose "
-                     "object such as jaxpen.Ogive(...)")
+    entry = NOSES.get(str(nose).lower())
+    if entry is None:
+        raise ValueError(f"unknown nose {nose!r}; use one of {', '.join(NOSES)} or a jaxpen nose "
+                         "object such as jaxpen.Ogive(...)")
+    return entry[0](radius, half_angle_deg)
+
+
+def make_rod(rod: str, radius: float = PAPER_RADIUS) -> MeasuringRod:
+    """The measuring rod ``rod`` of :data:`RODS` (``"steel"``, ``"soft"``) for a nose of
+    ``radius`` (m)."""
+    if rod not in RODS:
+        raise ValueError(f"unknown rod {rod!r}; use one of {', '.join(RODS)} or a "
+                         "jaxpen.MeasuringRod")
+    return MeasuringRod(radius=radius, **RODS[rod])
 
 
 def _config(nose: AbstractNose, drive, overrides) -> SimConfig:
@@ -75,15 +96,13 @@ def inverse_experiment(nose: str | AbstractNose = "flat", rod: str | MeasuringRo
     nose = make_nose(nose, overrides.pop("radius", PAPER_RADIUS), half_angle_deg)
     if rod is None or rod == "rigid":
         drive = ConstantVelocity()
-    elif rod == "steel":
-        drive = MeasuringRod(radius=nose.radius)
-    elif rod == "soft":
-        drive = MeasuringRod(radius=nose.radius, yield_stress=0.3e9)
     elif isinstance(rod, MeasuringRod):
         drive = rod
+    elif isinstance(rod, str) and rod in RODS:
+        drive = make_rod(rod, nose.radius)
     else:
-        raise ValueError(f"unknown rod {rod!r}; use None/'rigid', 'steel', 'soft' or a "
-                         "jaxpen.MeasuringRod")
+        raise ValueError(f"unknown rod {rod!r}; use None/'rigid', {', '.join(map(repr, RODS))} "
+                         "or a jaxpen.MeasuringRod")
     return _config(nose, drive, overrides)
 
 

@@ -4,6 +4,7 @@ impact velocity and the friction coefficient; and its :class:`Result`."""
 from __future__ import annotations
 
 import functools
+import itertools
 
 import equinox as eqx
 import jax
@@ -12,6 +13,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import soil, validation
+from .soil_model import AbstractSoil
 from .bodies import AbstractNose
 from .config import SimConfig, layout
 from .mpm import Dynamic, init_state, step
@@ -128,7 +130,7 @@ class Result(eqx.Module):
     nose: AbstractNose = eqx.field(static=True)
     snapshots: Snapshots | None = None
 
-    def check(self, params: soil.SandParams | None = None) -> "Result":
+    def check(self, params: AbstractSoil | None = None) -> "Result":
         """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable.
 
         The message names the most likely cause from what the run saw
@@ -141,19 +143,23 @@ class Result(eqx.Module):
         return self
 
 
-def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=276.0,
-             friction=0.0, progress: bool = False) -> Result:
+def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276.0,
+             friction=0.0, progress=False) -> Result:
     """Run a penetration of ``config.nose`` into the sand.
 
     Args:
         config: static configuration (a new one recompiles).
-        params: soil constants (traced; default the paper's sand).
+        params: the soil model with its constants (traced), any
+            :class:`~jaxpen.soil_model.AbstractSoil`; default the paper's sand.
         velocity: impact (or constant) body speed, m/s, in ``validation.VELOCITY_RANGE``,
             <= ``config.max_velocity`` and crossing half a cell within ``config.duration``.
         friction: Coulomb friction coefficient between body and soil (traced), in
             ``[0, validation.FRICTION_MAX]``.
-        progress: show a tqdm bar over the output samples (a host callback per output
-            interval; the result is then computed before ``simulate`` returns).
+        progress: ``True``: show a tqdm bar over the output samples; or a meter of your own,
+            any object with tqdm's ``n`` (samples done) and ``update(k)`` (``k`` more done),
+            of total ``layout(config).n_out``; ``False`` (default): none.  A host callback per
+            output interval ticks it; the result is then computed before ``simulate``
+            returns.
 
     Returns:
         A :class:`Result`.  ``jax.vmap`` over ``velocity`` or ``params`` and ``jax.jvp`` /
@@ -171,33 +177,43 @@ def simulate(config: SimConfig, params: soil.SandParams | None = None, velocity=
     dtype = jnp.dtype(config.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
     args = (config, params, jnp.asarray(velocity, dtype), jnp.asarray(friction, dtype))
-    if not progress:
-        return _simulate(*args, False)
-    global _PROGRESS_BAR
-    from tqdm.auto import tqdm
-    _PROGRESS_BAR = tqdm(total=layout(config).n_out, desc="simulate", unit="µs",
-                         unit_scale=config.output_interval * 1e6, leave=False)
+    if progress is False or progress is None:
+        return _simulate(*args, jnp.zeros((), jnp.int32), False)
+    n_out = layout(config).n_out
+    own = progress is True
+    if own:
+        from tqdm.auto import tqdm
+        meter = tqdm(total=n_out, desc="simulate", unit="µs",
+                     unit_scale=config.output_interval * 1e6, leave=False)
+    else:
+        meter = progress
+    # The meter is looked up by a traced ticket (the callback is fixed at compile time, the
+    # meter is not): a new meter never recompiles, and concurrent runs tick their own.
+    ticket = next(_TICKETS)
+    _METERS[ticket] = meter
     try:
-        return jax.block_until_ready(_simulate(*args, True))
+        return jax.block_until_ready(_simulate(*args, jnp.asarray(ticket, jnp.int32), True))
     finally:
-        _PROGRESS_BAR.close()
-        _PROGRESS_BAR = None
+        del _METERS[ticket]
+        if own:
+            meter.close()
 
 
-_PROGRESS_BAR = None
+_METERS: dict = {}
+_TICKETS = itertools.count(1)
 
 
-def _progress_tick(k):
+def _progress_tick(ticket, k):
     # Under vmap the callback runs once per batch member: advance to the furthest sample seen.
-    bar = _PROGRESS_BAR
-    if bar is not None:
+    meter = _METERS.get(int(np.max(np.asarray(ticket))))
+    if meter is not None:
         done = int(np.max(np.asarray(k))) + 1
-        if done > bar.n:
-            bar.update(done - bar.n)
+        if done > meter.n:
+            meter.update(done - meter.n)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _simulate(config: SimConfig, params, velocity, friction, progress=False) -> Result:
+@functools.partial(jax.jit, static_argnums=(0, 5))
+def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=False) -> Result:
     lay = layout(config)
     dynamic = Dynamic(params=params, friction=friction)
     state0 = init_state(config, params, velocity)
@@ -235,7 +251,7 @@ def _simulate(config: SimConfig, params, velocity, friction, progress=False) -> 
         state, nan_seen, snaps = carry
         state, force, rod, cfl, pressure = interval(state)
         if progress:
-            jax.debug.callback(_progress_tick, k)
+            jax.debug.callback(_progress_tick, ticket, k)
         P = state.particles
         momentum = 2 * np.pi * jnp.sum(P.mass * P.v[:, 1])
         nan = nan_seen | jnp.isnan(force) | jnp.any(jnp.isnan(P.rho)) | jnp.any(jnp.isnan(P.x))

@@ -24,7 +24,7 @@ model runs for every material point at every time step.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, ClassVar
 
 import equinox as eqx
 import jax
@@ -32,8 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._util import as_float_array as _array, is_traced, safe_sqrt
+from .soil_model import AbstractSoil, radial_return as _radial_return, register_soil
+from .soil_model import constant_names, second_invariant
+
 __all__ = [
     "SandParams",
+    "SandHistory",
     "loading_pressure",
     "loading_slope",
     "loading_curve",
@@ -62,13 +67,25 @@ HUGONIOT_LIMIT_FRACTION = 0.95
 _BEZIER_NEWTON_STEPS = 12
 
 
-def _array(x):
-    return jnp.asarray(x, dtype=jnp.result_type(float))
+class SandHistory(eqx.Module):
+    """Per-point history of Grigoryan's sand (arrays of one shape, usually ``(N,)``).
+
+    Attributes:
+        rho_max: largest density reached, kg/m³ (the turning point of the relief line).
+        p_max, slope_max: the loading curve ``f(rho_max)`` (Pa) and ``f'(rho_max)`` (m²/s²),
+            carried so that the curve is evaluated once per point and step (its Bézier root
+            solve dominates the cost of the soil model).
+    """
+
+    rho_max: Float[Array, "..."]
+    p_max: Float[Array, "..."]
+    slope_max: Float[Array, "..."]
 
 
-class SandParams(eqx.Module):
+@register_soil
+class SandParams(AbstractSoil):
     """Constants of Grigoryan's sand model (SI units); defaults = the source paper's sand of
-    natural moisture.
+    natural moisture.  The default soil model of every solver (:class:`AbstractSoil`).
 
     Every field is a JAX array, so a new value never recompiles a jitted solver, and the whole
     object is a pytree that ``jax.grad`` / ``jax.vmap`` see through.  Construction from
@@ -112,16 +129,80 @@ class SandParams(eqx.Module):
     gamma_p: Float[Array, ""] = eqx.field(converter=_array, default=5.0)
     yield_cap: Float[Array, ""] = eqx.field(converter=_array, default=float("inf"))
 
+    model_name: ClassVar[str] = "grigoryan"
+    #: ``log(x / x_ref)`` for positive constants, ``logit`` between bounds for the others;
+    #: ``B``'s upper bound is capped below the Hugoniot singularity (:meth:`fit_transform`).
+    fit_transforms: ClassVar[dict[str, tuple]] = {
+        "rho0": ("log", 1760.0),
+        "M": ("log", 2.1e9),
+        "n": ("logit", 0.5, 5.0),
+        "A": ("log", 500.0),
+        "B": ("logit", 1.0, 4.5),
+        "rho1": ("log", 1860.0),
+        "rho4": ("log", 2150.0),
+        "bezier_a": ("logit", 0.0, 0.5),
+        "bezier_b": ("logit", 0.0, 0.5),
+        "G": ("log", 150e6),
+        "alpha": ("logit", 0.0, 3.0),
+        "cohesion": ("log", 1e5),
+        "c0": ("log", 350.0),
+        "gamma_c": ("logit", 1.0, 20.0),
+        "gamma_p": ("logit", 1.0, 50.0),
+    }
+    #: the paper's six constants
+    default_free: ClassVar[tuple[str, ...]] = ("M", "n", "A", "B", "G", "alpha")
+
     def __check_init__(self):
         # Validation only when the values are concrete: inside jit/vmap the fields are tracers
         # (and equinox rebuilds modules without calling __init__ anyway).
         check_params(self)
 
-    def replace(self, **changes) -> "SandParams":
-        """A copy with some fields changed, e.g. ``params.replace(G=0.0)``."""
-        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
-        values.update(changes)
-        return SandParams(**values)
+    # --- AbstractSoil ----------------------------------------------------------------------
+    def loading_curve(self, rho):
+        return _loading(rho, self)
+
+    def initial_history(self, rho):
+        rho = jnp.asarray(rho)
+        zeros = jnp.zeros_like(rho)
+        return SandHistory(rho_max=rho, p_max=zeros, slope_max=zeros)
+
+    def compress(self, rho, history: SandHistory):
+        # The loading curve at rho_max is carried, not re-evaluated: one curve per point.
+        p_load, s_load = _loading(rho, self)
+        loading = rho >= history.rho_max
+        new = SandHistory(rho_max=jnp.where(loading, rho, history.rho_max),
+                          p_max=jnp.where(loading, p_load, history.p_max),
+                          slope_max=jnp.where(loading, s_load, history.slope_max))
+        p, slope = _branch(rho, new, p_load, s_load, self, two_segment_unloading)
+        return p, slope, new
+
+    def relief_slope(self, rho_max):
+        return self.c0**2 + self.gamma_c**2 * _loading(rho_max, self)[1]
+
+    def yield_shear_stress(self, p):
+        return yield_shear_stress(p, self)
+
+    def density_limit(self):
+        return hugoniot_limit_density(self)
+
+    def problems(self):
+        return params_problems(self)
+
+    def check_density(self, rho):
+        check_density_if_concrete(rho, self)
+
+    def density_limit_hint(self) -> str:
+        return (f"it is the Hugoniot's safe strain eps = {HUGONIOT_LIMIT_FRACTION}/B (the shock "
+                "adiabat is singular at eps = 1/B); lower the impact velocity or use a smaller B")
+
+    def fit_transform(self, name: str) -> tuple:
+        """The fitting space of constant ``name``; ``B`` stays below the Hugoniot singularity
+        at ``rho4`` (``1 - B eps4 > 0``) of these constants."""
+        spec = self.fit_transforms[name]
+        if name == "B" and spec[0] == "logit":
+            eps4 = 1.0 - float(self.rho0) / float(self.rho4)
+            spec = ("logit", spec[1], min(spec[2], 0.98 / eps4))
+        return spec
 
 
 def params_problems(p: SandParams) -> list[str]:
@@ -135,8 +216,8 @@ def params_problems(p: SandParams) -> list[str]:
     tangent-line limiter included) — exactly, from the Bernstein coefficients of the Bézier
     junction, the only piece that can fail.
     """
-    leaves = {k: getattr(p, k) for k in p.__dataclass_fields__}
-    if any(isinstance(x, jax.core.Tracer) for x in leaves.values()):
+    leaves = {k: getattr(p, k) for k in constant_names(p)}
+    if is_traced(leaves):
         return []
     try:
         v = {k: np.asarray(x, dtype=float) for k, x in leaves.items()}
@@ -413,8 +494,7 @@ def check_density(rho, params: SandParams) -> None:
 
 def check_density_if_concrete(rho, params) -> None:
     """:func:`check_density` when ``rho`` and the constants are concrete; nothing under jit."""
-    if isinstance(rho, jax.core.Tracer) or any(
-            isinstance(x, jax.core.Tracer) for x in (params.rho0, params.B)):
+    if is_traced(rho, params.rho0, params.B):
         return
     check_density(rho, params)
 
@@ -454,14 +534,20 @@ def two_segment_unloading(rho, rho_max, p_max, loading_slope_max, params: SandPa
     return p, slope
 
 
+def _branch(rho, history: SandHistory, p_load, s_load, params, unloading):
+    """Pressure and slope on the current branch: the loading curve's ``(p_load, s_load)`` at
+    ``rho`` where ``rho >= rho_max``, else the relief line from the turning point."""
+    p_un, s_un = unloading(rho, history.rho_max, history.p_max, history.slope_max, params)
+    loading = rho >= history.rho_max
+    return jnp.where(loading, p_load, p_un), jnp.where(loading, s_load, s_un)
+
+
 def _pressure_and_slope(rho, rho_max, params, unloading):
     rho = jnp.asarray(rho)
     rho_max = jnp.maximum(jnp.asarray(rho_max), params.rho0)
     p_load, s_load = _loading(rho, params)
     p_star, s_star = _loading(rho_max, params)
-    p_un, s_un = unloading(rho, rho_max, p_star, s_star, params)
-    loading = rho >= rho_max
-    return jnp.where(loading, p_load, p_un), jnp.where(loading, s_load, s_un)
+    return _branch(rho, SandHistory(rho_max, p_star, s_star), p_load, s_load, params, unloading)
 
 
 def pressure(rho: ArrayLike, rho_max: ArrayLike, params: SandParams,
@@ -479,9 +565,7 @@ def pressure(rho: ArrayLike, rho_max: ArrayLike, params: SandParams,
 def sound_speed(rho: ArrayLike, rho_max: ArrayLike, params: SandParams,
                 unloading: UnloadingLaw = two_segment_unloading) -> Array:
     """Bulk sound speed ``sqrt(dp/drho)`` on the current branch, m/s (0 in loose sand)."""
-    slope = _pressure_and_slope(rho, rho_max, params, unloading)[1]
-    pos = slope > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, slope, 1.0)), 0.0)
+    return safe_sqrt(_pressure_and_slope(rho, rho_max, params, unloading)[1])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -502,12 +586,6 @@ def yield_limit(p: ArrayLike, params: SandParams) -> Array:
     return yield_shear_stress(p, params) ** 2
 
 
-def second_invariant(s: ArrayLike) -> Array:
-    """``J2 = ½ s:s`` of deviators with trailing axis ``(s_rr, s_zz, s_thth, s_rz)``, Pa²."""
-    s = jnp.asarray(s)
-    return 0.5 * (s[..., 0] ** 2 + s[..., 1] ** 2 + s[..., 2] ** 2 + 2.0 * s[..., 3] ** 2)
-
-
 def radial_return(s: ArrayLike, p: ArrayLike, params: SandParams) -> Array:
     """Scale the deviator onto the yield surface where ``J2 > F(p)`` (the paper's
     normalisation), unchanged elsewhere.
@@ -517,60 +595,26 @@ def radial_return(s: ArrayLike, p: ArrayLike, params: SandParams) -> Array:
         p: pressure, shape ``(...)``, Pa.
 
     Returns:
-        The returned deviator, shape ``(..., 4)``, Pa.  Safe ``where`` forms keep gradients
-        finite at ``s = 0`` and at ``p = 0``.
+        The returned deviator, shape ``(..., 4)``, Pa (:func:`jaxpen.soil_model.radial_return`
+        with the limit :func:`yield_shear_stress`).
     """
-    s = jnp.asarray(s)
-    j2 = second_invariant(s)
-    k = yield_shear_stress(p, params)
-    over = j2 > k**2
-    scale = jnp.where(over, k / jnp.sqrt(jnp.where(over, j2, 1.0)), 1.0)
-    return s * scale[..., None]
+    return _radial_return(s, yield_shear_stress(p, params))
 
 
 def deviator_update(s: ArrayLike, velocity_gradient: ArrayLike, hoop_rate: ArrayLike,
-                    dt: ArrayLike, params: SandParams, p: ArrayLike | None = None) -> Array:
-    """One explicit step of the Jaumann deviator equation (docs/design.md), then radial return.
-
-    ``s <- R (s) R^T + 2 G dt (D - tr(D)/3 I)`` with ``R = exp(W dt)`` the exact rotation of the
-    in-plane spin ``W_rz = ½(dv_r/dz - dv_z/dr)``: the first-order form
-    ``s + dt (W s - s W)`` of the paper, integrated exactly, so a rigid spin leaves ``J2`` and
-    the trace unchanged to round-off.
+                    dt: ArrayLike, params: AbstractSoil, p: ArrayLike | None = None) -> Array:
+    """One explicit step of the Jaumann deviator equation (docs/design.md), then radial return:
+    :meth:`AbstractSoil.deviator_update` of ``params`` (any soil model), as a function.
 
     Args:
         s: deviator ``(..., 4)`` = (s_rr, s_zz, s_thth, s_rz), Pa.
         velocity_gradient: ``(..., 2, 2)``, ``L[i, j] = dv_i/dx_j`` with (r, z) ordering, 1/s.
         hoop_rate: ``D_thth = v_r / r``, shape ``(...)``, 1/s.
         dt: time step, s.
-        params: soil constants (uses ``G`` and the strength constants).
+        params: soil constants (uses ``G`` and the strength).
         p: pressure (Pa) for the yield limit; ``None`` skips the return (elastic trial only).
 
     Returns:
         Updated deviator ``(..., 4)``, Pa.
     """
-    s = jnp.asarray(s)
-    L = jnp.asarray(velocity_gradient)
-    d_rr, d_zz = L[..., 0, 0], L[..., 1, 1]
-    d_tt = jnp.asarray(hoop_rate)
-    d_rz = 0.5 * (L[..., 0, 1] + L[..., 1, 0])
-    spin = 0.5 * (L[..., 0, 1] - L[..., 1, 0])
-    mean = (d_rr + d_zz + d_tt) / 3.0
-
-    theta = spin * dt
-    c, sn = jnp.cos(theta), jnp.sin(theta)
-    s_rr, s_zz, s_tt, s_rz = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
-    # R s R^T with R = [[c, sn], [-sn, c]]
-    r_rr = c * c * s_rr + 2 * c * sn * s_rz + sn * sn * s_zz
-    r_zz = sn * sn * s_rr - 2 * c * sn * s_rz + c * c * s_zz
-    r_rz = c * sn * (s_zz - s_rr) + (c * c - sn * sn) * s_rz
-
-    two_g_dt = 2.0 * params.G * dt
-    new = jnp.stack([
-        r_rr + two_g_dt * (d_rr - mean),
-        r_zz + two_g_dt * (d_zz - mean),
-        s_tt + two_g_dt * (d_tt - mean),
-        r_rz + two_g_dt * d_rz,
-    ], axis=-1)
-    if p is None:
-        return new
-    return radial_return(new, p, params)
+    return params.deviator_update(s, velocity_gradient, hoop_rate, dt, p)

@@ -125,8 +125,8 @@ def number(name: str, value, lo=None, hi=None, *, lo_open=False, hi_open=False, 
 
 
 def _is_traced(x) -> bool:
-    import jax
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+    from ._util import is_traced  # (jax is imported when first needed)
+    return is_traced(x)
 
 
 def check_velocity(velocity, max_velocity: float | None = None) -> np.ndarray:
@@ -311,11 +311,17 @@ def _time_step_problem(config, params) -> str | None:
     before running it."""
     from .analytic import max_wave_speed
     from .config import layout
-    fields = params.__dataclass_fields__
-    leaves = {f: np.asarray(getattr(params, f)) for f in fields}
-    if any(x.ndim for x in leaves.values()) or all(
-            float(x) == fields[f].default for f, x in leaves.items()):
-        return None
+    import dataclasses
+
+    from .soil import SandParams
+    # (the defaults as declared: constructing a soil here could trace under jit)
+    defaults = {f.name: np.asarray(f.default) for f in dataclasses.fields(params)}
+    values = {f: np.asarray(getattr(params, f)) for f in defaults}
+    if any(values[f].ndim > defaults[f].ndim for f in defaults):
+        return None  # a batch of constants (vmap): checked member by member elsewhere
+    if type(params) is SandParams and all(np.array_equal(values[f], defaults[f])
+                                          for f in defaults):
+        return None  # the paper's sand: the default time step is sized for it
     lay = layout(config)
     c = max_wave_speed(config.max_velocity, params)
     cfl = lay.dt * (c + config.max_velocity) / lay.h
@@ -538,10 +544,8 @@ def diagnose_instability(result, params=None, cfl_limit: float = 1.0) -> str:
 
     A CFL number above ``cfl_limit`` before the first NaN points at the time step; a NaN while
     the CFL number stayed low points at the input — with ``params`` (the run's soil constants)
-    given, a non-finite or non-monotone soil is named exactly (:func:`jaxpen.soil.params_problems`).
+    given, a non-finite or non-monotone soil is named exactly (its ``problems()``).
     """
-    from . import soil
-
     bad = np.asarray(result.unstable)
     n = bad.shape[-1]
     bad = bad.reshape(-1, n)
@@ -557,7 +561,7 @@ def diagnose_instability(result, params=None, cfl_limit: float = 1.0) -> str:
     head = f"run went unstable from sample {k} (t = {t[k]:.3g} s){where}"
     seen = cfl[: k + 1][np.isfinite(cfl[: k + 1])]
     cfl_max = float(seen.max()) if seen.size else float("nan")
-    soil_problems = soil.params_problems(params) if params is not None else []
+    soil_problems = params.problems() if params is not None else []
     if soil_problems:
         return f"{head}: the soil constants are the cause: {soil_problems[0]}"
     if cfl_max > cfl_limit or (nan[k] and cfl_max > 0.9 * cfl_limit):
@@ -570,7 +574,7 @@ def diagnose_instability(result, params=None, cfl_limit: float = 1.0) -> str:
         cause = ("the inputs pass their checks, so this is a solver failure worth reporting; "
                  "raising the viscosity coefficients may help" if params is not None else
                  "most likely a NaN or non-physical input: check the soil constants with "
-                 "jaxpen.soil.check_params(params) (or pass them: result.check(params))")
+                 "params.problems() (or pass them: result.check(params))")
         return f"{head}: NaN while {low}, so not a time-step problem; {cause}"
     return (f"{head}: flagged unstable without a NaN and with CFL {cfl_max:.3g} <= "
             f"{cfl_limit:g}")

@@ -82,7 +82,9 @@ def test_one_wave_speed_bound_for_every_solver():
     from jaxpen.config import max_wave_speed
     c = analytic.max_wave_speed(300.0)
     assert max_wave_speed(jaxpen.SimConfig(max_velocity=300.0)) == c
-    assert column._max_wave_speed(300.0) == c
+    assert analytic.default_max_wave_speed(300.0) == c
+    assert column.time_step(1e-3, max_velocity=300.0) == column.time_step(
+        1e-3, max_velocity=300.0, max_wave_speed=c)
     assert max_wave_speed(jaxpen.SimConfig(wave_speed=5000.0)) == 5000.0
     # the unloading P-wave just behind the strength-free shock
     p = SandParams()

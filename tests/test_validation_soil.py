@@ -9,10 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxpen.soil_model import constant_names
 from jaxpen import soil
 from jaxpen.soil import SandParams
 
-FIELDS = list(SandParams.__dataclass_fields__)
+FIELDS = list(constant_names(SandParams))
 
 
 @pytest.mark.parametrize("field", FIELDS)

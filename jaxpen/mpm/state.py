@@ -5,16 +5,17 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float, Int, PyTree
 
-from .. import soil
+from ..soil_model import AbstractSoil
 from ..config import SimConfig, layout
 
 
 class Dynamic(eqx.Module):
-    """Traced inputs of a run: soil constants and the Coulomb friction coefficient."""
+    """Traced inputs of a run: the soil model with its constants (any
+    :class:`~jaxpen.soil_model.AbstractSoil`) and the Coulomb friction coefficient."""
 
-    params: soil.SandParams
+    params: AbstractSoil
     friction: Float[Array, ""]
 
 
@@ -27,9 +28,9 @@ class Particles(eqx.Module):
         C: APIC affine velocity matrix ``C[i, j] ~ dv_i/dx_j``, 1/s, shape (N, 2, 2).
         mass: per-radian mass ``rho0 A_p r_p``, kg/rad, shape (N,).
         rho: density, kg/m³, shape (N,).
-        rho_max: largest density reached (history of the unloading law), kg/m³, shape (N,).
-        p_max, slope_max: loading curve ``f(rho_max)`` (Pa) and ``f'(rho_max)`` (m²/s²),
-            carried so that the curve is evaluated once per step, shape (N,).
+        history: the soil model's history variables (its
+            :meth:`~jaxpen.soil_model.AbstractSoil.initial_history`: for Grigoryan's sand the
+            largest density reached and the loading curve there), arrays of leading axis N.
         s: deviator (s_rr, s_zz, s_thth, s_rz), Pa, shape (N, 4).
         p: pressure including the artificial viscosity, Pa, shape (N,).
     """
@@ -39,9 +40,7 @@ class Particles(eqx.Module):
     C: Float[Array, "N 2 2"]
     mass: Float[Array, " N"]
     rho: Float[Array, " N"]
-    rho_max: Float[Array, " N"]
-    p_max: Float[Array, " N"]
-    slope_max: Float[Array, " N"]
+    history: PyTree[Float[Array, " N"]]
     s: Float[Array, "N 4"]
     p: Float[Array, " N"]
 
@@ -64,7 +63,7 @@ class State(eqx.Module):
     contact_pressure: Float[Array, " n_bins"] | None = None
 
 
-def init_state(config: SimConfig, params: soil.SandParams, velocity) -> State:
+def init_state(config: SimConfig, params: AbstractSoil, velocity) -> State:
     """Soil at rest filling ``0 <= z <= soil_depth``, the tip on the free surface."""
     lay = layout(config)
     dtype = jnp.dtype(config.dtype)
@@ -75,7 +74,8 @@ def init_state(config: SimConfig, params: soil.SandParams, velocity) -> State:
     zeros = jnp.zeros((n,), dtype)
     particles = Particles(
         x=x, v=jnp.zeros((n, 2), dtype), C=jnp.zeros((n, 2, 2), dtype), mass=mass,
-        rho=zeros + rho0, rho_max=zeros + rho0, p_max=zeros, slope_max=zeros, s=jnp.zeros((n, 4), dtype), p=zeros)
+        rho=zeros + rho0, history=params.initial_history(zeros + rho0),
+        s=jnp.zeros((n, 4), dtype), p=zeros)
     velocity = jnp.asarray(velocity, dtype)
     zero = jnp.zeros((), dtype)
     return State(particles=particles, drive=config.drive.init(velocity, zero),

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import soil
+from .._util import safe_sqrt
 from ..config import SimConfig, layout
 from ..contact import Body, bin_pressure
 from .shapes import stencil
@@ -23,30 +23,6 @@ from .transfers import g2p, p2g
 from .state import Dynamic, State
 
 _TWO_PI = 2.0 * np.pi
-
-
-def _soil_pressure(rho, rho_max_old, p_max_old, slope_max_old, params):
-    """Pressure (Pa) and dp/drho (m²/s²) on the current branch, and the new history.
-
-    Same law as :func:`jaxpen.soil.pressure` (loading curve where ``rho >= rho_max``, else the
-    relief line from ``rho_max``), but the loading curve at ``rho_max`` is carried in the state
-    instead of being re-evaluated: the curve is then evaluated once per particle and step,
-    which halves the cost of the soil model (its Bézier root solve dominates the step).
-    """
-    p_load, s_load = soil.loading_curve(rho, params)
-    loading = rho >= rho_max_old
-    rho_max = jnp.where(loading, rho, rho_max_old)
-    p_max = jnp.where(loading, p_load, p_max_old)
-    slope_max = jnp.where(loading, s_load, slope_max_old)
-    p_un, s_un = soil.two_segment_unloading(rho, rho_max, p_max, slope_max, params)
-    p = jnp.where(loading, p_load, p_un)
-    slope = jnp.where(loading, s_load, s_un)
-    return p, slope, rho_max, p_max, slope_max
-
-
-def _safe_sqrt(x):
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def _cell_mean(value, volume, x, lay):
@@ -204,19 +180,18 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     # Materialise the inputs of the soil model: without the barrier XLA fuses (and recomputes)
     # the whole gather/reduction chain into each of the Bézier Newton iterations.
     rho, L, hoop = jax.lax.optimization_barrier((rho, L, hoop))
-    p_new, slope, rho_max, p_max, slope_max = _soil_pressure(rho, P.rho_max, P.p_max,
-                                                             P.slope_max, params)
-    s_new = soil.deviator_update(P.s, L, hoop, dt, params, p=p_new)
-    c = _safe_sqrt(slope + 4.0 * params.G / (3.0 * rho))
+    p_new, slope, history = params.compress(rho, P.history)
+    s_new = params.deviator_update(P.s, L, hoop, dt, p=p_new)
+    c = safe_sqrt(slope + 4.0 * params.G / (3.0 * rho))
     compress = tr_d < 0
     q = jnp.where(compress, rho * h * (config.viscosity_linear * c * (-tr_d)
                                        + config.viscosity_quadratic * h * tr_d**2), 0.0)
-    speed = jax.lax.stop_gradient(c + _safe_sqrt(jnp.sum(v_new**2, axis=-1)))
+    speed = jax.lax.stop_gradient(c + safe_sqrt(jnp.sum(v_new**2, axis=-1)))
     cfl = jnp.max(speed) * dt / h
 
     particles = eqx.tree_at(
-        lambda t: (t.x, t.v, t.C, t.rho, t.rho_max, t.p_max, t.slope_max, t.s, t.p), P,
-        (x_new, v_new, C_new, rho, rho_max, p_max, slope_max, s_new, p_new + q))
+        lambda t: (t.x, t.v, t.C, t.rho, t.history, t.s, t.p), P,
+        (x_new, v_new, C_new, rho, history, s_new, p_new + q))
     return State(particles=particles, drive=drive.advance(state.drive, force, dt),
                  step=state.step + 1, force=force, cfl=cfl,
                  grid_mass=_TWO_PI * jnp.sum(g_m), contact_pressure=pressure)
