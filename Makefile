@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test notebooks bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	MPLBACKEND=Agg $(PY) -m pytest -q -n 2 --dist loadfile
+
+# Every notebook executed at smoke resolution (studies: outside make test).
+notebooks: $(STAMP)
+	MPLBACKEND=Agg $(PY) -m pytest -q -n 2 -m notebooks tests/test_notebooks.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/solver_benchmark.py

@@ -38,7 +38,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import calibrate  # noqa: E402
 import jaxpen  # noqa: E402
-from calibrate.fit import ParameterSpace, _compiled  # noqa: E402
+from calibrate.fit import _compiled  # noqa: E402
+from calibrate.space import ParameterSpace  # noqa: E402
 from jaxpen.config import layout  # noqa: E402
 
 ALL = ("M", "n", "A", "B", "G", "alpha")

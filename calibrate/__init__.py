@@ -1,4 +1,5 @@
-"""calibrate — fit Grigoryan's sand constants to measured peak and quasi-steady forces.
+"""calibrate — fit soil constants (Grigoryan's sand by default, any ``jaxpen`` soil model) to
+measured peak and quasi-steady forces.
 
 Public API::
 
@@ -14,12 +15,17 @@ Public API::
 
     result = calibrate.fit(tests, model="analytic", free=("M", "n", "A", "B", "G", "alpha"),
                            optimizer="lm", state_dir="out/fit1")  # one model, resumable
+    calibrate.fit(tests, "mpm", base=jaxpen.TabulatedSoil())  # another soil model: its own
+                                                              # default_free constants
 
 Command line: ``jaxpen-calibrate DATA.csv --free M,n,A,B,G,alpha --model analytic --out DIR``.
 """
 
 from .data import DataError, Measurement, TestSet, load_tests
-from .fit import DEFAULT_FREE, FitResult, ParameterSpace, StateMismatch, fit, residual_function
+from .fit import fit, residual_function
+from .space import DEFAULT_FREE, ParameterSpace
+from .state import StateMismatch
+from .statistics import FitResult
 from .model import AnalyticModel, MPMModel, Model, PistonModel, make_model
 from .report import write_report
 from .stages import Stage, StagedFit, fit_stages

@@ -200,7 +200,8 @@ def main(argv=None) -> int:
     from . import data as data_mod
     from jaxpen.soil_model import load_soil
 
-    from .fit import StateMismatch, fit
+    from .fit import fit
+    from .state import StateMismatch
     from .model import make_model
     from .report import summary_table, write_report
 

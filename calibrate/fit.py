@@ -1,5 +1,7 @@
-"""Fitting the soil constants: transformed parameters, weighted residuals, LM / optax loops
-that save their state after every iteration, and the statistics of the answer.
+"""Fitting the soil constants: weighted residuals and the LM / optax loops that save their
+state after every iteration.  The parts live beside it: the parameter space in
+:mod:`calibrate.space`, the saved state in :mod:`calibrate.state`, the statistics of the answer
+in :mod:`calibrate.statistics`.
 
 Residuals: ``r_i = (value_i - model_i) / uncertainty_i`` — the relative misfit divided by the
 relative uncertainty, so a force of 200 kN and a drag coefficient of 0.4 weigh alike when
@@ -19,7 +21,6 @@ same answer as an uninterrupted run (the loops are deterministic functions of th
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -27,7 +28,6 @@ import time
 import zipfile
 from typing import Callable, Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,108 +38,13 @@ from jaxpen.soil_model import AbstractSoil
 from .data import TestSet
 from .model import Model, make_model
 
+from .space import DEFAULT_FREE, TRANSFORMS, ParameterSpace
+from .state import (_RESTART, OPTAX_FILE, STATE_FILE, StateFileError, StateMismatch,
+                    _fingerprint, _load_state, _new_state, _save)
+from .statistics import FitResult, _summarise
+
 __all__ = ["ParameterSpace", "FitResult", "fit", "residual_function", "DEFAULT_FREE",
            "TRANSFORMS", "StateMismatch", "StateFileError"]
-
-#: The soil constants the calibration fits by default (the paper's M, n, A, B, G, alpha).
-DEFAULT_FREE = SandParams.default_free
-
-#: ``name -> ("log", x_ref)`` or ``("logit", lo, hi)``: the fitting space of Grigoryan's sand
-#: (each soil model carries its own, ``AbstractSoil.fit_transforms``).
-TRANSFORMS = SandParams.fit_transforms
-
-STATE_FILE = "fit_state.json"
-OPTAX_FILE = "optax_state.npz"
-
-
-class StateMismatch(ValueError):
-    """``resume`` found a saved state of a different fit (other data, model or constants)."""
-
-
-class StateFileError(StateMismatch):
-    """``resume`` found a state file that is empty, truncated, corrupted or not a fit state."""
-
-
-class ParameterSpace:
-    """Map between the free constants (physical units) and the unconstrained vector ``u``.
-
-    Args:
-        free: names of the free constants of the soil model, e.g. ``("M", "n", "A", "B")``
-            (the model's ``fit_transforms`` name the ones it can fit).
-        base: the soil whose other constants stay fixed (default the paper's sand); any
-            :class:`~jaxpen.soil_model.AbstractSoil`.
-        bounds: optional overrides ``{name: (lo, hi)}`` (logit) or ``{name: None}`` (log).
-    """
-
-    def __init__(self, free: Sequence[str], base: AbstractSoil | None = None,
-                 bounds: dict | None = None):
-        self.base = SandParams() if base is None else base
-        transforms = type(self.base).fit_transforms
-        free = tuple(free)
-        unknown = [f for f in free if f not in transforms]
-        if unknown:
-            raise ValueError(f"cannot fit {', '.join(unknown)} of {type(self.base).__name__}: "
-                             f"choose from {', '.join(transforms)}")
-        if len(set(free)) != len(free):
-            raise ValueError(f"free constants repeated: {','.join(free)}")
-        if not free:
-            raise ValueError("no free constants: give at least one, e.g. --free A,B")
-        self.free = free
-        self.specs = {}
-        for name in free:
-            spec = self.base.fit_transform(name)
-            if bounds and name in bounds:
-                b = bounds[name]
-                spec = ("log", float(getattr(self.base, name))) if b is None else ("logit", *b)
-                if name == "B" and spec[0] == "logit":  # still below the Hugoniot singularity
-                    spec = ("logit", spec[1], min(spec[2], self.base.fit_transform("B")[2]))
-            self.specs[name] = spec
-
-    def describe(self) -> dict:
-        return {n: list(s) for n, s in self.specs.items()}
-
-    def _to_x(self, name, u):
-        spec = self.specs[name]
-        if spec[0] == "log":
-            return spec[1] * jnp.exp(u)
-        lo, hi = spec[1], spec[2]
-        return lo + (hi - lo) * jax.nn.sigmoid(u)
-
-    def _to_u(self, name, x):
-        spec = self.specs[name]
-        x = np.asarray(x, dtype=float)
-        if spec[0] == "log":
-            if not x > 0:
-                raise ValueError(f"{name} = {x:g} must be > 0 to be fitted (log transform)")
-            return float(np.log(x / spec[1]))
-        lo, hi = spec[1], spec[2]
-        if not lo < x < hi:
-            raise ValueError(f"{name} = {x:g} lies outside the fitting bounds ({lo:g}, {hi:g}); "
-                             "start inside them or change the bounds")
-        y = (x - lo) / (hi - lo)
-        return float(np.log(y) - np.log1p(-y))
-
-    def to_physical(self, u) -> dict:
-        """``{name: value}`` (physical units) of the vector ``u``; works on tracers."""
-        return {n: self._to_x(n, u[i]) for i, n in enumerate(self.free)}
-
-    def to_params(self, u) -> AbstractSoil:
-        """The full soil (``base``'s model) for ``u``, other constants from ``base``;
-        traceable."""
-        x = self.to_physical(u)
-        return eqx.tree_at(lambda p: [getattr(p, n) for n in self.free], self.base,
-                           [jnp.asarray(x[n], dtype=jnp.result_type(float)) for n in self.free])
-
-    def to_unconstrained(self, values: dict | AbstractSoil) -> np.ndarray:
-        """``u`` of the physical values (a dict or a soil; missing names from ``base``)."""
-        get = (lambda n: getattr(values, n)) if isinstance(values, AbstractSoil) else (
-            lambda n: values.get(n, getattr(self.base, n)))
-        return np.array([self._to_u(n, get(n)) for n in self.free], dtype=float)
-
-    def dx_du(self, u) -> np.ndarray:
-        """``d x_i / d u_i`` (the transforms are separable), physical units per unit ``u``."""
-        return np.array([float(jax.grad(lambda t, n=n: self._to_x(n, t))(jnp.asarray(u[i])))
-                         for i, n in enumerate(self.free)])
 
 
 def residual_function(tests: TestSet, model: Model, space: ParameterSpace, key=None):
@@ -187,6 +92,12 @@ class _Evaluator:
         key = self.model.static_key(self.tests, self.space.to_params(u))
         return _compiled(self.tests, self.model, self.space, key), u
 
+    def traceable_residuals(self, u):
+        """The residual function ``r(u)`` (traceable, not jitted) compiled for the static key
+        at ``u``: for optimisers that trace their own update (optax' line search)."""
+        (residuals, _, _, _), _ = self._functions(u)
+        return residuals
+
     def residuals(self, u):
         (_, _, res_jit, _), u = self._functions(u)
         return np.asarray(res_jit(u))
@@ -208,152 +119,6 @@ class _Evaluator:
     def unstable_rows(self, r) -> list[str]:
         """Labels of the tests whose residual is not finite (an unstable or NaN run)."""
         return [self.tests.rows[i].label() for i in np.flatnonzero(~np.isfinite(r))]
-
-
-@dataclasses.dataclass
-class FitResult:
-    """Outcome of :func:`fit` (physical units throughout).
-
-    Attributes:
-        params: fitted free constants ``{name: value}``.
-        stderr: standard errors ``{name: value}`` from the linearised covariance
-            ``s² (J_xᵀ J_x)⁻¹`` at the optimum, ``J_x`` the Jacobian of the residuals w.r.t. the
-            physical constants and ``s² = 2 loss / (m - p)`` the residual variance (reduced
-            χ²), as for ``scipy.optimize.curve_fit(absolute_sigma=False)``: errors then follow
-            the actual scatter even if the stated uncertainties are off by a common factor.
-            ``stderr_stated`` uses ``s² = 1`` (stated uncertainties trusted).  With ``m <= p``
-            no variance can be estimated and ``s² = 1`` is used.
-        correlation: correlation matrix (list of lists, order of ``free``).
-        residuals: per-row normalised residuals ``(value - model)/uncertainty``.
-        predictions: per-row model values, SI.
-        singular_values: of the scaled Jacobian ``∂r/∂ln x`` (relative sensitivities),
-            descending.
-        undetermined: directions the data cannot determine, judged with the stated
-            uncertainties: singular values below 1 (that combination of ln-constants has a
-            standard error over 100 %) or below ``rcond × max``, plus any constant whose own
-            relative standard error exceeds 100 %; each named by its dominant constants, e.g.
-            ``"0.71 G -0.70 M"``.
-        params_soil: the full fitted soil (the model of ``base``).
-        start: the starting values of the free constants.
-        jacobian_u: the Jacobian of the residuals in ``u`` at the answer, (rows, free).
-        jacobian_kind: ``"exact"`` (``jacfwd`` at the answer) or ``"broyden"`` (secant-updated
-            from an earlier one: the statistical errors are approximate).
-    """
-
-    free: tuple
-    params: dict
-    stderr: dict
-    stderr_stated: dict
-    correlation: list
-    residuals: list
-    predictions: list
-    loss: float
-    iterations: int
-    converged: bool
-    message: str
-    singular_values: list
-    singular_vectors: list
-    undetermined: list
-    chi2_reduced: float
-    history: list
-    params_soil: AbstractSoil
-    optimizer: str
-    model: dict
-    skipped: list
-    elapsed_s: float
-    u: list
-    start: dict | None = None
-    jacobian_u: list | None = None
-    jacobian_kind: str = "exact"
-
-    def to_json(self, tests: TestSet | None = None, start: dict | None = None,
-                true: dict | None = None) -> dict:
-        rows = []
-        if tests is not None:
-            for m, r, p in zip(tests.rows, self.residuals, self.predictions):
-                rows.append({"line": m.line, "nose": m.nose, "half_angle_deg": m.half_angle_deg,
-                             "velocity": m.velocity, "quantity": m.quantity, "value": m.value,
-                             "uncertainty": m.uncertainty, "model": p, "residual": r,
-                             "source": m.source})
-        out = {
-            "params": self.params, "stderr": self.stderr, "stderr_stated": self.stderr_stated,
-            "correlation": {"names": list(self.free), "matrix": self.correlation},
-            "residuals": rows if rows else self.residuals,
-            "loss": self.loss, "chi2_reduced": self.chi2_reduced,
-            "iterations": self.iterations, "converged": self.converged, "message": self.message,
-            "identifiability": {"singular_values": self.singular_values,
-                                "singular_vectors": self.singular_vectors,
-                                "undetermined": self.undetermined},
-            "optimizer": self.optimizer, "jacobian": self.jacobian_kind,
-            "model": self.model, "skipped_rows": self.skipped,
-            "elapsed_s": self.elapsed_s,
-            "all_params": self.params_soil.to_dict(),
-        }
-        start = self.start if start is None else start
-        if start is not None:
-            out["start"] = start
-        if true is not None:
-            out["true"] = true
-        return out
-
-
-# ----------------------------------------------------------------------------------------------
-# State files
-# ----------------------------------------------------------------------------------------------
-
-def _write_json_atomic(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)  # a crash mid-write leaves the previous state intact
-
-
-_RESTART = "run without --resume to start over (the new fit overwrites it)"
-
-
-def _load_state(path, fingerprint, optimizer, n_free) -> dict:
-    """The saved state of this fit, checked: ``StateFileError`` for an unreadable, truncated or
-    foreign file, ``StateMismatch`` for the state of another fit; both name the file and say
-    how to start over."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            saved = json.load(fh)
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        what = "empty" if isinstance(err, json.JSONDecodeError) and not err.doc.strip() else (
-            f"not valid JSON, truncated or corrupted ({str(err).splitlines()[0]})")
-        raise StateFileError(f"{path} is {what}; {_RESTART}") from None
-    except OSError as err:
-        raise StateFileError(f"cannot read {path} ({err.strerror or err}); {_RESTART}") from None
-    keys = {"fingerprint", "u", "iteration", "history", "converged"}
-    if optimizer == "lm":
-        keys |= {"lam", "nu"}
-    if not isinstance(saved, dict) or not keys <= set(saved):
-        missing = sorted(keys - set(saved)) if isinstance(saved, dict) else []
-        raise StateFileError(f"{path} is not a jaxpen-calibrate fit state"
-                             f"{' (no ' + ', '.join(missing) + ')' if missing else ''}; {_RESTART}")
-    if saved["fingerprint"] != json.loads(json.dumps(fingerprint)):
-        raise StateMismatch(f"the state in {path} belongs to another fit (different data, model, "
-                            f"free constants or optimizer); use another --out, or {_RESTART}")
-    u, it = saved["u"], saved["iteration"]
-    ok = (isinstance(u, list) and len(u) == n_free
-          and all(isinstance(x, (int, float)) and math.isfinite(x) for x in u)
-          and isinstance(it, int) and not isinstance(it, bool) and it >= 0
-          and isinstance(saved["history"], list))
-    if ok and optimizer == "lm":
-        lam, nu = saved["lam"], saved["nu"]
-        ok = (lam is None or (isinstance(lam, (int, float)) and lam > 0)) and (
-            isinstance(nu, (int, float)) and nu > 0)
-    if not ok:
-        raise StateFileError(f"{path} has corrupted values (u, iteration, history or damping); "
-                             f"{_RESTART}")
-    return saved
-
-
-def _fingerprint(tests, model, space, optimizer, options):
-    base = {f: x for f, x in space.base.to_dict().items() if f not in space.free}
-    return {"data": tests.fingerprint(), "model": model.describe(), "free": list(space.free),
-            "fixed": base, "transforms": space.describe(), "optimizer": optimizer,
-            "options": options}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -521,18 +286,6 @@ class _Progress:
             self.bar.close()
 
 
-def _new_state(fingerprint, u0, start_values):
-    return {"fingerprint": fingerprint, "u": [float(x) for x in u0], "iteration": 0,
-            "loss": None, "converged": False, "message": "", "history": [], "start": start_values}
-
-
-def _save(state_path, state, callback):
-    if state_path:
-        _write_json_atomic(state_path, state)
-    if callback is not None:
-        callback(state["iteration"], np.asarray(state["u"]), state["loss"])
-
-
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=3.0, broyden=False, J0=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
@@ -645,7 +398,7 @@ def _run_optax(name, u0, trial, ev, max_iter, state_path, saved, fingerprint, re
 
     # The line search of lbfgs evaluates trial points inside the jitted update: they use the
     # compilation (for the MPM model: the time step) of the start point.
-    residuals = ev._functions(np.asarray(u0))[0][0]
+    residuals = ev.traceable_residuals(np.asarray(u0))
 
     def loss_fn(u):
         r = residuals(u)
@@ -717,80 +470,3 @@ def _run_optax(name, u0, trial, ev, max_iter, state_path, saved, fingerprint, re
         state["message"] = f"stopped at max_iter = {max_iter}"
     _save(state_path, state, None)
     return state
-
-
-def _name_direction(names, v, threshold=0.3):
-    """``("0.71 G -0.70 M", ["G", "M"])``: the components of a unit vector above ``threshold``."""
-    order = np.argsort(-np.abs(v))
-    sign = 1.0 if v[order[0]] >= 0 else -1.0
-    dominant = [names[i] for i in order if abs(v[i]) >= threshold]
-    parts = [f"{sign * v[i]:+.2f} {names[i]}" for i in order if abs(v[i]) >= threshold]
-    return " ".join(parts).lstrip("+"), dominant
-
-
-def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, elapsed):
-    if "J" in state:  # Broyden: the updated Jacobian the fit ended with
-        r, J_u = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
-        kind = "broyden"
-    else:
-        r, J_u = ev.residuals_and_jacobian(u)
-        kind = "exact"
-    names = list(space.free)
-    x = space.to_physical(jnp.asarray(u))
-    x = np.array([float(x[n]) for n in names])
-    J_x = J_u / space.dx_du(u)[None, :]          # ∂r/∂x, physical units
-    scale = np.where(x != 0, np.abs(x), 1.0)
-    J_rel = J_x * scale[None, :]                  # ∂r/∂ln x: relative sensitivities
-    m, p = J_rel.shape
-    loss = 0.5 * float(r @ r)
-    s2 = 2.0 * loss / (m - p) if m > p else 1.0
-    U, S, Vt = np.linalg.svd(J_rel, full_matrices=True)
-    # fewer rows than constants: the missing singular values are zeros (null space of J)
-    S = np.concatenate([S, np.zeros(p - S.size)])
-    S_safe = np.where(S > 0, S, np.nan)
-    cov_rel = (Vt.T / S_safe**2) @ Vt            # (J_relᵀ J_rel)⁻¹ in the basis of ln x
-    with np.errstate(invalid="ignore"):
-        rel_err_stated = np.sqrt(np.diag(cov_rel))
-    rel_err_stated = np.where(np.isfinite(rel_err_stated), rel_err_stated, np.inf)
-    err_stated = rel_err_stated * scale
-    err = err_stated * math.sqrt(s2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov_rel / np.outer(rel_err_stated, rel_err_stated)
-    corr = np.where(np.isfinite(corr), corr, np.nan)
-    # Identifiability is judged against the *stated* uncertainties (a property of the test
-    # design, not of one noise draw): the residuals are normalised by them, so S_k is the
-    # inverse standard error of the combination V_k of ln-constants.  S_k < 1 means that
-    # combination is known to worse than ±100 %; S_k < rcond S_max flags numerical rank loss.
-    undetermined = []
-    smax = float(S[0]) if S.size else 0.0
-    for k in range(len(S)):
-        if smax == 0 or S[k] < max(rcond * smax, 1.0):
-            text, dominant = _name_direction(names, Vt[k])
-            undetermined.append({"singular_value": float(S[k]),
-                                 "relative": float(S[k] / smax) if smax else 0.0,
-                                 "direction": text, "constants": dominant})
-    poorly = [n for n, e in zip(names, rel_err_stated) if not e < 1.0]
-    for n in poorly:
-        if not any(n in d["constants"] for d in undetermined):
-            undetermined.append({"singular_value": None, "relative": None,
-                                 "direction": f"{n} (relative standard error > 100 %)",
-                                 "constants": [n]})
-    # residual = (value - model) / uncertainty: the predictions without another model run
-    preds = np.asarray(tests.values) - r * np.asarray(tests.uncertainties)
-
-    def clean(a):
-        return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
-
-    return FitResult(
-        free=tuple(names), params=dict(zip(names, map(float, x))),
-        stderr={n: (float(e) if np.isfinite(e) else None) for n, e in zip(names, err)},
-        stderr_stated={n: (float(e) if np.isfinite(e) else None) for n, e in zip(names, err_stated)},
-        correlation=[clean(row) for row in corr], residuals=[float(v) for v in r],
-        predictions=[float(v) for v in preds], loss=loss, iterations=int(state["iteration"]),
-        converged=bool(state.get("converged", False)), message=state.get("message", ""),
-        singular_values=[float(s) for s in S], singular_vectors=[clean(v) for v in Vt],
-        undetermined=undetermined, chi2_reduced=float(s2) if m > p else float("nan"),
-        history=state["history"], params_soil=space.to_params(jnp.asarray(u)),
-        optimizer=optimizer, model=model.describe(), skipped=skipped, elapsed_s=elapsed,
-        u=[float(v) for v in u], start=state.get("start"),
-        jacobian_u=[[float(x) for x in row] for row in J_u], jacobian_kind=kind)

@@ -142,7 +142,14 @@ class AnalyticModel(Model):
     def describe(self):
         return {"name": self.name, "cone_method": self.cone_method}
 
+    #: the observables the closed forms give
+    QUANTITIES = ("peak_force", "quasi_steady_force", "drag_coefficient")
+
     def unsupported(self, m):
+        if m.quantity not in self.QUANTITIES:
+            return f"the analytic relations give no {m.quantity}; use --model mpm"
+        if m.nose not in ("flat", "hemisphere", "cone"):
+            return f"the analytic relations have no {m.nose} nose; use --model mpm"
         if m.nose == "hemisphere" and m.quantity == "peak_force":
             return "no analytic peak force for a hemisphere; use --model mpm"
         if m.nose in ("flat", "hemisphere") and m.quantity == "drag_coefficient":

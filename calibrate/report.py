@@ -12,7 +12,7 @@ import numpy as np
 from jaxpen.observables import OBSERVABLES
 
 from .data import Measurement, TestSet
-from .fit import FitResult
+from .statistics import FitResult
 
 __all__ = ["write_report", "summary_table"]
 

@@ -39,7 +39,8 @@ from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
 
 from .data import TestSet
-from .fit import FitResult, StateMismatch, _write_json_atomic, fit
+from .fit import FitResult, fit
+from .state import StateMismatch, _write_json_atomic
 from .model import Model
 
 __all__ = ["Stage", "StagedFit", "fit_stages"]
@@ -173,7 +174,7 @@ HANDOVER_MARGIN = 0.05
 
 
 def _inside_bounds(params: dict, free, base, bounds, verbose) -> dict:
-    from .fit import ParameterSpace
+    from .space import ParameterSpace
     space = ParameterSpace(free, base, bounds)
     out = dict(params)
     for n in free:

@@ -22,7 +22,7 @@ _apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
 
 from . import analytic, convergence, problems, signals, soil, soil_model
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
-from .config import SimConfig
+from .config import Outputs, SimConfig
 from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
 from .rod import MeasuringRod, RodProperties
@@ -34,7 +34,7 @@ from .tabulated_soil import TabulatedSoil
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
-    "SimConfig", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
+    "SimConfig", "Outputs", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
     "NodeBandContact", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
     "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",

@@ -207,6 +207,7 @@ _CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
 
 def _config(args, max_velocity, snapshot_times=(), soil=None):
     from . import contact, problems
+    from .config import Outputs
     from .drives import ConstantVelocity, FreeFlight
 
     drive = {"constant": lambda: ConstantVelocity(), "free": lambda: FreeFlight(args.mass),
@@ -216,7 +217,7 @@ def _config(args, max_velocity, snapshot_times=(), soil=None):
     # the presets' geometry, with the drive chosen here (any SimConfig field overrides)
     return problems.constant_rate(nose, drive=drive, cells_per_radius=args.cells_per_radius,
                                   duration=args.duration, max_velocity=max_velocity,
-                                  snapshot_times=tuple(snapshot_times),
+                                  outputs=Outputs(snapshot_times=tuple(snapshot_times)),
                                   contact=getattr(contact, _CONTACTS[args.contact])(),
                                   dtype="float32" if args.float32 else "float64",
                                   wave_speed=_wave_speed(soil, max_velocity))
@@ -301,6 +302,9 @@ def _run_simulate(args):
           f"hard max {peak_hard / 1e3:.2f} kN)")
     print(f"  quasi-steady force  {qs / 1e3:10.2f} kN")
     print(f"  drag coefficient Cx {cx:10.3f}")
+    for name, o in OBSERVABLES.items():  # any observable registered beyond the three above
+        if name not in ("peak_force", "quasi_steady_force", "drag_coefficient"):
+            print(f"  {name:19s} {measured[name] * o.display_scale:10.3f} {o.display_unit}")
     for key, value in record["analytic"].items():
         unit = "" if key.startswith("drag") else " kN"
         print(f"  analytic {key:28s} {value / (1e3 if unit else 1):10.3f}{unit}")

@@ -19,7 +19,7 @@ from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .contact import AbstractContact, ParticlePenalty
 
-__all__ = ["SimConfig"]
+__all__ = ["SimConfig", "Outputs"]
 
 
 def _static_float(x):
@@ -30,6 +30,24 @@ def _static_float(x):
         return float(x)
     except (TypeError, ValueError):
         return x
+
+
+class Outputs(eqx.Module):
+    """What a run records besides its force history (static: a change recompiles; none of it
+    changes the physics).
+
+    Attributes:
+        pressure_bins: number of arc-length bins of the contact-pressure profile
+            (``Result.contact_pressure``); 0 (default) records none and costs nothing.  The
+            bins split the generatrix from the tip over the head plus one radius of cylinder.
+        snapshot_times: times (s, within ``[0, duration]``) of particle snapshots
+            (``Result.snapshots``), each taken at the end of the nearest output interval;
+            ``()`` (default) records none.
+    """
+
+    pressure_bins: int = eqx.field(static=True, default=0)
+    snapshot_times: tuple[float, ...] = eqx.field(
+        static=True, default=(), converter=lambda ts: tuple(float(t) for t in np.ravel(ts)))
 
 
 class SimConfig(eqx.Module):
@@ -72,12 +90,8 @@ class SimConfig(eqx.Module):
         apic: APIC transfers if True, else a PIC/FLIP blend with weight ``flip``.
         flip: FLIP fraction when ``apic`` is False.
         dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
-        pressure_bins: number of arc-length bins of the contact-pressure profile
-            (``Result.contact_pressure``); 0 (default) records none and costs nothing.  The
-            bins split the generatrix from the tip over the head plus one radius of cylinder.
-        snapshot_times: times (s, within ``[0, duration]``) of particle snapshots
-            (``Result.snapshots``), each taken at the end of the nearest output interval;
-            ``()`` (default) records none.
+        outputs: what a run records besides its force history (:class:`Outputs`: the
+            contact-pressure profile, particle snapshots); default none.
     """
 
     nose: AbstractNose = eqx.field(static=True, default=FlatNose(0.01))
@@ -103,9 +117,7 @@ class SimConfig(eqx.Module):
     apic: bool = eqx.field(static=True, default=True)
     flip: float = eqx.field(static=True, default=0.95, converter=_static_float)
     dtype: str = eqx.field(static=True, default="float64")
-    pressure_bins: int = eqx.field(static=True, default=0)
-    snapshot_times: tuple[float, ...] = eqx.field(
-        static=True, default=(), converter=lambda ts: tuple(float(t) for t in np.ravel(ts)))
+    outputs: Outputs = eqx.field(static=True, default=Outputs())
 
     @property
     def h(self) -> float:

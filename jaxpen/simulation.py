@@ -29,7 +29,7 @@ class UnstableRunError(RuntimeError):
 
 
 class ContactPressure(eqx.Module):
-    """Contact-pressure profile along the body surface (``config.pressure_bins > 0``).
+    """Contact-pressure profile along the body surface (``config.outputs.pressure_bins > 0``).
 
     Attributes:
         distance: bin centres, m, (n_bins,): arc length along the generatrix from the tip (the
@@ -63,7 +63,7 @@ class ContactPressure(eqx.Module):
 
 
 class Snapshots(eqx.Module):
-    """Particle snapshots (``config.snapshot_times``), e.g. for :func:`jaxpen.vtk.write_series`.
+    """Particle snapshots (``config.outputs.snapshot_times``), e.g. for :func:`jaxpen.vtk.write_series`.
 
     Attributes:
         t: snapshot times, s, (n_snap,): the end of the output interval nearest to each
@@ -87,7 +87,7 @@ class Snapshots(eqx.Module):
 def _snapshot_indices(config: SimConfig) -> np.ndarray:
     """Output index (sample k ends at (k + 1) · output_interval) nearest each snapshot time."""
     n_out = layout(config).n_out
-    t = np.asarray(config.snapshot_times, dtype=float)
+    t = np.asarray(config.outputs.snapshot_times, dtype=float)
     return np.clip(np.round(t / config.output_interval).astype(int) - 1, 0, n_out - 1)
 
 
@@ -103,7 +103,7 @@ class Result(eqx.Module):
         rod_force: axial force at the measuring rod's gauge station, N, compression positive,
             the mean over each output interval like ``force`` (``None``: rigid body).
         contact_pressure: contact-pressure profile, a :class:`ContactPressure`
-            (``None``: ``config.pressure_bins == 0``).
+            (``None``: ``config.outputs.pressure_bins == 0``).
         max_cfl: largest CFL number reached over each interval.
         total_mass: soil mass on the grid at ``t`` (full circle), kg.
         soil_momentum: axial momentum of the soil at ``t`` (full circle), kg·m/s.
@@ -112,7 +112,7 @@ class Result(eqx.Module):
         nose: the nose of the run (static).
         rho0: initial soil density, kg/m³.
         snapshots: particle snapshots, a :class:`Snapshots` (``None``: no
-            ``config.snapshot_times``).
+            ``config.outputs.snapshot_times``).
     """
 
     t: Float[Array, " n_out"]
@@ -220,7 +220,7 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
     drive = config.drive
 
     has_rod = drive.rod_force(state0.drive) is not None
-    n_bins = config.pressure_bins
+    n_bins = config.outputs.pressure_bins
     snap_idx = _snapshot_indices(config)
     n_snap = len(snap_idx)
 

@@ -216,8 +216,9 @@ def config_problems(config, velocity=None) -> list[str]:
         x = getattr(config, name)
         if not isinstance(x, float) or not math.isfinite(x):
             problems.append(f"{name} must be a finite number (got {x!r})")
-    if not all(isinstance(t, float) and math.isfinite(t) for t in config.snapshot_times):
-        problems.append(f"snapshot_times must be finite numbers of s (got {config.snapshot_times})")
+    times = config.outputs.snapshot_times
+    if not all(isinstance(t, float) and math.isfinite(t) for t in times):
+        problems.append(f"snapshot_times must be finite numbers of s (got {times})")
     if problems:
         return problems
     h = config.h
@@ -261,15 +262,16 @@ def config_problems(config, velocity=None) -> list[str]:
     elif config.dtype == "float64" and not jax.config.jax_enable_x64:
         problems.append("dtype 'float64' needs jax.config.update('jax_enable_x64', True) before "
                         "any JAX work (or dtype='float32'); without it the run would be float32")
-    if not (isinstance(config.pressure_bins, (int, np.integer)) and config.pressure_bins >= 0):
-        problems.append(f"pressure_bins must be an integer >= 0 (got {config.pressure_bins!r})")
-    elif config.pressure_bins > 0:
+    bins = config.outputs.pressure_bins
+    if not (isinstance(bins, (int, np.integer)) and bins >= 0):
+        problems.append(f"pressure_bins must be an integer >= 0 (got {bins!r})")
+    elif bins > 0:
         try:
             config.nose.head_arc_length
         except NotImplementedError:
             problems.append(f"pressure_bins needs a nose with an arc length; "
-                            f"{type(config.nose).__name__} has none: set pressure_bins=0")
-    bad = [t for t in config.snapshot_times if not 0 <= t <= config.duration * (1 + 1e-9)]
+                            f"{type(config.nose).__name__} has none: set Outputs(pressure_bins=0)")
+    bad = [t for t in config.outputs.snapshot_times if not 0 <= t <= config.duration * (1 + 1e-9)]
     if bad:
         problems.append(f"snapshot_times {bad} lie outside [0, duration = {config.duration:g} s]; "
                         "request times within the run or lengthen the duration")
@@ -435,7 +437,7 @@ def estimate_cost(config, batch: int = 1, tangents: int = 0) -> Cost:
     width = 1 + tangents
     per = BYTES_PER_PARTICLE["float32" if config.dtype == "float32" else "float64"]
     item = 4 if config.dtype == "float32" else 8
-    snaps = len(config.snapshot_times) * n * 7 * item
+    snaps = len(config.outputs.snapshot_times) * n * 7 * item
     memory = BASE_MEMORY + batch * width * (n * per + snaps)
     return Cost(n, steps, memory, batch * width * n * steps / THROUGHPUT, batch)
 

@@ -161,8 +161,8 @@ t_star = H / 225.0
 dur = min(DURATION, 2.2 * t_star) if SMOKE else max(DURATION, 2.2 * t_star)
 runs = {}
 for c0 in (200.0, 2000.0):
-    for label, maker in (("constant", lambda: problems.constant_rate("cone", cells_per_radius=CPR, duration=dur, pressure_bins=16)),
-                         ("44 g", lambda: problems.free_flight("cone", 0.044, cells_per_radius=CPR, duration=dur, pressure_bins=16))):
+    for label, maker in (("constant", lambda: problems.constant_rate("cone", cells_per_radius=CPR, duration=dur, outputs=jaxpen.Outputs(pressure_bins=16))),
+                         ("44 g", lambda: problems.free_flight("cone", 0.044, cells_per_radius=CPR, duration=dur, outputs=jaxpen.Outputs(pressure_bins=16)))):
         runs[(c0, label)] = jaxpen.simulate(maker(), params.replace(c0=c0), 225.0, 0.3).check()
 fig, ax = plt.subplots(figsize=(7, 4))
 for (c0, label), r in runs.items():

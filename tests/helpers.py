@@ -1,7 +1,6 @@
 """Shared test helpers."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -13,9 +12,9 @@ def central_difference(f, x, rel_step=1e-6, abs_step=None):
 
 
 def with_field(params, name, value):
-    """``params`` with field ``name`` set to ``value`` (may be a tracer)."""
-    import equinox as eqx
-    return eqx.tree_at(lambda p: getattr(p, name), params, jnp.asarray(value))
+    """``params`` with field ``name`` set to ``value`` (may be a tracer): the soil's own
+    ``replace``, which checks concrete values."""
+    return params.replace(**{name: value})
 
 
 def assert_close(a, b, rtol, atol=0.0, msg=""):

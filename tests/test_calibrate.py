@@ -10,7 +10,8 @@ import pytest
 
 import calibrate
 from calibrate.data import Measurement, TestSet
-from calibrate.fit import TRANSFORMS, ParameterSpace, _compiled
+from calibrate.fit import _compiled
+from calibrate.space import TRANSFORMS, ParameterSpace
 from calibrate.model import Model
 from jaxpen import SandParams, soil
 

@@ -51,7 +51,7 @@ def test_flat_piston_pressure_is_face_stress():
     R = 0.004
     cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=4,
                            soil_depth=0.05, headroom=0.004, duration=30e-6, output_interval=1e-6,
-                           cfl=0.4, pressure_bins=8)
+                           cfl=0.4, outputs=jaxpen.Outputs(pressure_bins=8))
     res = jaxpen.simulate(cfg, PARAMS, 276.0).check()
     cp = res.contact_pressure
     assert isinstance(cp, jaxpen.simulation.ContactPressure)
@@ -77,7 +77,8 @@ def test_flat_piston_pressure_is_face_stress():
 def test_cone_profile_on_immersed_part_only():
     # 60 µs: at 4 cells per radius the first ~40 µs are carried by the soil plug at the tip (the
     # cone is then narrower than two cells); the flank takes load after that.
-    cfg = problems.constant_rate("cone", cells_per_radius=4, duration=60e-6, pressure_bins=12)
+    cfg = problems.constant_rate("cone", cells_per_radius=4, duration=60e-6,
+                                 outputs=jaxpen.Outputs(pressure_bins=12))
     res = jaxpen.simulate(cfg, velocity=225.0, friction=0.3).check()
     cp = res.contact_pressure
     p, dist = np.asarray(cp.pressure), np.asarray(cp.distance)
@@ -92,7 +93,7 @@ def test_cone_profile_on_immersed_part_only():
 
 
 def test_pressure_under_vmap_and_off_by_default():
-    cfg = dataclasses.replace(TINY, pressure_bins=6)
+    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=6))
     vs = jnp.array([150.0, 276.0])
     batch = jax.vmap(lambda v: jaxpen.simulate(cfg, PARAMS, v).contact_pressure)(vs)
     assert batch.pressure.shape == (2, 6, 6) and batch.dynamic_pressure.shape == (2, 6)
@@ -109,4 +110,4 @@ def test_pressure_under_vmap_and_off_by_default():
 
 def test_invalid_pressure_bins():
     with pytest.raises(ValueError, match="pressure_bins"):
-        dataclasses.replace(TINY, pressure_bins=-1).validate()
+        dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=-1)).validate()

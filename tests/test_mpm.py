@@ -77,17 +77,21 @@ def _mean_force(params, friction=0.0):
 def test_jvp_and_grad_match_finite_differences():
     """Forward mode (jacfwd = batched jvp) and reverse mode (checkpointed grad) of the mean
     force over a window, against central differences, for each calibrated constant."""
-    jac = jax.jacfwd(_mean_force)(PARAMS)
-    grads = jax.grad(_mean_force)(PARAMS)
-    assert np.all(np.isfinite(jax.tree_util.tree_leaves(jac)))
-    assert np.all(np.isfinite(jax.tree_util.tree_leaves(grads)))
-    for name in ["M", "n", "A", "B", "G", "alpha"]:
-        x0 = float(getattr(PARAMS, name))
-        fd = float(central_difference(lambda x: _mean_force(with_field(PARAMS, name, x)), x0,
-                                      rel_step=1e-5))
+    names = ["M", "n", "A", "B", "G", "alpha"]
+
+    def force_of(x):  # tangents of the six calibrated constants only (not all 16 fields)
+        return _mean_force(PARAMS.replace(**dict(zip(names, x))))
+
+    x0 = jnp.array([float(getattr(PARAMS, name)) for name in names])
+    jac = np.asarray(jax.jacfwd(force_of)(x0))
+    grads = np.asarray(jax.grad(force_of)(x0))
+    assert np.all(np.isfinite(jac)) and np.all(np.isfinite(grads))
+    for i, name in enumerate(names):
+        fd = float(central_difference(lambda x: _mean_force(with_field(PARAMS, name, x)),
+                                      float(x0[i]), rel_step=1e-5))
         assert abs(fd) > 0, name
-        np.testing.assert_allclose(float(getattr(jac, name)), fd, rtol=1e-3, err_msg=name)
-        np.testing.assert_allclose(float(getattr(grads, name)), fd, rtol=1e-3, err_msg=name)
+        np.testing.assert_allclose(jac[i], fd, rtol=1e-3, err_msg=name)
+        np.testing.assert_allclose(grads[i], fd, rtol=1e-3, err_msg=name)
 
 
 def test_grad_wrt_friction_finite_and_matches_fd():

@@ -3,7 +3,6 @@ the axis mirror, scatter and gather as transposes), the compile count of a param
 the progress meter passed in."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

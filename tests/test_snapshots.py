@@ -20,7 +20,7 @@ TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,
 
 
 def test_snapshots_shapes_physics_and_vtk(tmp_path):
-    cfg = dataclasses.replace(TINY, snapshot_times=(0.0, 5.2e-6))
+    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(snapshot_times=(0.0, 5.2e-6)))
     res = jaxpen.simulate(cfg, PARAMS, 276.0).check()
     snaps = res.snapshots
     assert isinstance(snaps, jaxpen.simulation.Snapshots)
@@ -50,14 +50,15 @@ def test_snapshots_shapes_physics_and_vtk(tmp_path):
 
 def test_snapshot_times_validated():
     with pytest.raises(ValueError, match="snapshot_times"):
-        dataclasses.replace(TINY, snapshot_times=(1e-6, 7e-6)).validate()
+        dataclasses.replace(TINY, outputs=jaxpen.Outputs(snapshot_times=(1e-6, 7e-6))).validate()
     with pytest.raises(ValueError, match="snapshot_times"):
-        jaxpen.simulate(dataclasses.replace(TINY, snapshot_times=(-1e-6,)), PARAMS, 276.0)
-    assert dataclasses.replace(TINY, snapshot_times=[2e-6]).snapshot_times == (2e-6,)
+        jaxpen.simulate(dataclasses.replace(TINY, outputs=jaxpen.Outputs(snapshot_times=(-1e-6,))),
+                        PARAMS, 276.0)
+    assert dataclasses.replace(TINY, outputs=jaxpen.Outputs(snapshot_times=[2e-6])).outputs.snapshot_times == (2e-6,)
 
 
 def test_grad_with_pressure_and_snapshots():
-    cfg = dataclasses.replace(TINY, pressure_bins=4, snapshot_times=(3e-6,))
+    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=4, snapshot_times=(3e-6,)))
 
     def f(M):
         res = jaxpen.simulate(cfg, with_field(PARAMS, "M", M), 276.0)

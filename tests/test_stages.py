@@ -11,7 +11,8 @@ import pytest
 import calibrate
 import jaxpen
 from calibrate.data import Measurement, TestSet
-from calibrate.fit import ParameterSpace, _Evaluator
+from calibrate.fit import _Evaluator
+from calibrate.space import ParameterSpace
 from calibrate.model import Model
 from jaxpen import SandParams, analytic
 from jaxpen.config import layout

@@ -62,7 +62,9 @@ def test_issue_geometry_cases():
     ("soil_depth", "deep"), ("snapshot_times", (float("nan"),)),
 ])
 def test_non_finite_config_fields(field, value):
-    refused(rf"{field} must be (a )?finite", dataclasses.replace(TINY, **{field: value}))
+    change = ({"outputs": jaxpen.Outputs(snapshot_times=value)} if field == "snapshot_times"
+              else {field: value})
+    refused(rf"{field} must be (a )?finite", dataclasses.replace(TINY, **change))
 
 
 def test_flip_and_particles_per_cell_ranges():

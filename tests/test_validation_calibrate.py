@@ -13,7 +13,7 @@ import calibrate
 from calibrate import DataError, load_tests
 from calibrate.cli import main as cli_main
 from calibrate.data import MAX_ROWS, Measurement, TestSet
-from calibrate.fit import StateFileError, StateMismatch
+from calibrate.state import StateFileError, StateMismatch
 from calibrate.model import Model
 
 HEADER = "nose,half_angle_deg,velocity,quantity,value,uncertainty,source\n"

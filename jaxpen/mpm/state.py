@@ -51,7 +51,7 @@ class State(eqx.Module):
     ``force``, ``cfl`` and ``grid_mass`` are the last step's diagnostics (N, dimensionless,
     kg over the full circle), read by the time loop.  ``contact_pressure`` is the last step's
     contact pressure per arc-length bin (Pa, (pressure_bins,); ``None`` when
-    ``config.pressure_bins == 0``).
+    ``config.outputs.pressure_bins == 0``).
     """
 
     particles: Particles
@@ -81,5 +81,5 @@ def init_state(config: SimConfig, params: AbstractSoil, velocity) -> State:
     return State(particles=particles, drive=config.drive.init(velocity, zero),
                  step=jnp.zeros((), jnp.int32), force=zero, cfl=zero,
                  grid_mass=2 * np.pi * jnp.sum(mass),
-                 contact_pressure=(jnp.zeros((config.pressure_bins,), dtype)
-                                   if config.pressure_bins > 0 else None))
+                 contact_pressure=(jnp.zeros((config.outputs.pressure_bins,), dtype)
+                                   if config.outputs.pressure_bins > 0 else None))

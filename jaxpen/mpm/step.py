@@ -110,7 +110,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     v_z = jnp.where(fix_z, 0.0, v_z)
 
     # --- contact, grid phase ---------------------------------------------------------------
-    n_bins = config.pressure_bins
+    n_bins = config.outputs.pressure_bins
     node_touching = None if touching is None else grid[:, 5] * inv_m
     on_grid = contact.grid_velocity(body, v_r, v_z, active, node_r, node_z, node_touching,
                                     dynamic.friction, h)
