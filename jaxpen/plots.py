@@ -41,13 +41,8 @@ def loading_diagram(params: soil.SandParams | None = None, rho_max: float | None
         r = np.linspace(rho0, rs, 400)
         p = np.asarray(soil.pressure(jnp.asarray(r), rs, params)) * mpa
         ax.plot(r, p, "C3:", lw=1.6, label="3: relief line (assumed law)" if i == 0 else None)
-    ax.set_xlabel("density ρ (kg/m³)")
-    ax.set_ylabel("pressure p (MPa)")
-    ax.set_title("Loading diagram of sand (Grigoryan's model)")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, "density ρ (kg/m³)", "pressure p (MPa)",
+                   "Loading diagram of sand (Grigoryan's model)", "upper left")
 
 
 def piston_face_stress(velocities=(100.0, 276.0, 400.0), params: soil.SandParams | None = None,
@@ -76,10 +71,16 @@ def piston_face_stress(velocities=(100.0, 276.0, 400.0), params: soil.SandParams
                 label=f"U = {u:g} m/s (1D column)")
         ax.axhline(exact * 1e-6, color=f"C{i}", ls="--", lw=1.0,
                    label=f"exact σ = {exact * 1e-6:.1f} MPa")
-    ax.set_xlabel("time t (µs)")
-    ax.set_ylabel("piston-face stress (MPa, compression > 0)")
-    ax.set_title("Piston driven into sand: face stress vs the exact shock state")
+    return _finish(fig, ax, "time t (µs)", "piston-face stress (MPa, compression > 0)",
+                   "Piston driven into sand: face stress vs the exact shock state", "lower right")
+
+
+def _finish(fig, ax, xlabel, ylabel, title, legend_loc):
+    """The house style of every figure: labels, title, a light grid, a small legend."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc=legend_loc, fontsize=8)
     fig.tight_layout()
     return fig
