@@ -75,23 +75,41 @@ def _mean_force(params, friction=0.0):
 
 
 def test_jvp_and_grad_match_finite_differences():
-    """Forward mode (jacfwd = batched jvp) and reverse mode (checkpointed grad) of the mean
-    force over a window, against central differences, for each calibrated constant."""
+    """Forward mode (jacfwd = batched jvp) of the mean force, the mean contact pressure and the
+    mean snapshot density against central differences (the force for each calibrated constant,
+    the two recorded outputs for M), and reverse mode (checkpointed scan) against forward mode
+    to round-off, through all three outputs at once: one reverse-mode compilation, which
+    dominates the cost of the check."""
     names = ["M", "n", "A", "B", "G", "alpha"]
+    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=4,
+                                                           snapshot_times=(3e-6,)))
 
-    def force_of(x):  # tangents of the six calibrated constants only (not all 16 fields)
-        return _mean_force(PARAMS.replace(**dict(zip(names, x))))
+    def observed(params):
+        res = jaxpen.simulate(cfg, params, 276.0)
+        return jnp.stack([jnp.mean(res.force[2:]),
+                          jnp.mean(res.contact_pressure.pressure[2:]) * 1e-8,
+                          jnp.mean(res.snapshots.density) * 1e-3])
+
+    def of_x(x):  # tangents of the six calibrated constants only (not all 16 fields)
+        return observed(PARAMS.replace(**dict(zip(names, x))))
 
     x0 = jnp.array([float(getattr(PARAMS, name)) for name in names])
-    jac = np.asarray(jax.jacfwd(force_of)(x0))
-    grads = np.asarray(jax.grad(force_of)(x0))
-    assert np.all(np.isfinite(jac)) and np.all(np.isfinite(grads))
+    fwd = np.asarray(jax.jacfwd(of_x)(x0))  # (output, constant)
+    # reverse mode of one weighted sum in which each output weighs alike: an error in any
+    # output's adjoint shows against forward mode
+    weights = 1.0 / np.abs(fwd).max(axis=1)
+    rev = np.asarray(jax.grad(lambda x: jnp.dot(jnp.asarray(weights), of_x(x)))(x0))
+    assert np.all(np.isfinite(fwd)) and np.all(np.isfinite(rev))
+    np.testing.assert_allclose(rev, weights @ fwd, rtol=1e-6, atol=1e-9)
     for i, name in enumerate(names):
-        fd = float(central_difference(lambda x: _mean_force(with_field(PARAMS, name, x)),
-                                      float(x0[i]), rel_step=1e-5))
-        assert abs(fd) > 0, name
-        np.testing.assert_allclose(jac[i], fd, rtol=1e-3, err_msg=name)
-        np.testing.assert_allclose(grads[i], fd, rtol=1e-3, err_msg=name)
+        fd = central_difference(lambda x: observed(with_field(PARAMS, name, x)), float(x0[i]),
+                                rel_step=1e-5 if name != "M" else 1e-4)
+        assert abs(fd[0]) > 0, name
+        np.testing.assert_allclose(fwd[0, i], fd[0], rtol=1e-3, err_msg=name)
+        if name == "M":  # the contact pressure (binned) and the snapshot density
+            pressure_and_density = fwd[1, i] + fwd[2, i]
+            assert pressure_and_density != 0
+            np.testing.assert_allclose(pressure_and_density, fd[1] + fd[2], rtol=2e-2)
 
 
 def test_grad_wrt_friction_finite_and_matches_fd():

@@ -3,12 +3,10 @@
 import dataclasses
 import os
 
-import jax
 import jax.numpy as jnp
 import meshio
 import numpy as np
 import pytest
-from helpers import with_field
 
 import jaxpen
 from jaxpen import vtk
@@ -57,16 +55,5 @@ def test_snapshot_times_validated():
     assert dataclasses.replace(TINY, outputs=jaxpen.Outputs(snapshot_times=[2e-6])).outputs.snapshot_times == (2e-6,)
 
 
-def test_grad_with_pressure_and_snapshots():
-    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=4, snapshot_times=(3e-6,)))
-
-    def f(M):
-        res = jaxpen.simulate(cfg, with_field(PARAMS, "M", M), 276.0)
-        return (jnp.mean(res.contact_pressure.pressure[2:]) * 1e-8
-                + jnp.mean(res.snapshots.density) * 1e-3)
-
-    g = jax.grad(f)(2.0e9)
-    d = 1e-4 * 2.0e9
-    fd = (f(2.0e9 + d) - f(2.0e9 - d)) / (2 * d)
-    assert np.isfinite(float(g)) and float(g) != 0
-    np.testing.assert_allclose(float(g), float(fd), rtol=2e-2)
+# Gradients through the contact pressure and the snapshots are checked with the solver's other
+# derivatives, in one compilation: tests/test_mpm.py::test_jvp_and_grad_match_finite_differences.
