@@ -16,8 +16,6 @@ from .statistics import FitResult
 
 __all__ = ["write_report", "summary_table"]
 
-_UNITS = {"M": "Pa", "A": "m/s", "G": "Pa", "rho0": "kg/m³", "rho1": "kg/m³", "rho4": "kg/m³",
-          "cohesion": "Pa", "c0": "m/s"}
 _QUANTITY_UNITS = {name: (o.display_unit, o.display_scale) for name, o in OBSERVABLES.items()}
 
 
@@ -38,7 +36,7 @@ def summary_table(result: FitResult, start: dict | None = None, true: dict | Non
         ["fit/true-1"] if true else []) + (["|fit-true|/comb."] if true and discretisation else [])
     rows = []
     for n in result.free:
-        row = [n, _UNITS.get(n, "–")]
+        row = [n, type(result.params_soil).units.get(n, "–")]
         if true:
             row.append(_fmt(true.get(n)))
         if start:
@@ -199,7 +197,8 @@ def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
            else result.to_json(used, start=start, true=true))
     out["plots"] = [os.path.basename(p) for p in paths]
     # Units of everything above: constants (dimensionless where not listed), SI measured values.
-    out["units"] = {"params": {n: _UNITS.get(n, "1") for n in out.get("params", {})},
+    units = type(result.params_soil).units
+    out["units"] = {"params": {n: units.get(n, "1") for n in out.get("params", {})},
                     **{name: o.unit for name, o in OBSERVABLES.items()},
                     "velocity": "m/s", "residuals": "1 (in units of the stated uncertainty)"}
     tmp = os.path.join(out_dir, "result.json.tmp")

@@ -130,6 +130,9 @@ class SandParams(AbstractSoil):
     yield_cap: Float[Array, ""] = eqx.field(converter=_array, default=float("inf"))
 
     model_name: ClassVar[str] = "grigoryan"
+    units: ClassVar[dict[str, str]] = {
+        "rho0": "kg/m³", "M": "Pa", "A": "m/s", "rho1": "kg/m³", "rho4": "kg/m³", "G": "Pa",
+        "cohesion": "Pa", "c0": "m/s", "yield_cap": "Pa"}
     #: ``log(x / x_ref)`` for positive constants, ``logit`` between bounds for the others;
     #: ``B``'s upper bound is capped below the Hugoniot singularity (:meth:`fit_transform`).
     fit_transforms: ClassVar[dict[str, tuple]] = {

@@ -113,6 +113,8 @@ class AbstractSoil(eqx.Module):
             logit between bounds).
         default_free: the constants a calibration fits when none are named.
         model_name: the key of the model in :data:`SOIL_MODELS` and in ``--soil`` files.
+        units: ``{field: SI unit}`` of the dimensional constants (the others are
+            dimensionless), for tables and JSON.
     """
 
     rho0: eqx.AbstractVar[Float[Array, ""]]
@@ -121,6 +123,7 @@ class AbstractSoil(eqx.Module):
     fit_transforms: ClassVar[dict[str, tuple]] = {}
     default_free: ClassVar[tuple[str, ...]] = ()
     model_name: ClassVar[str] = ""
+    units: ClassVar[dict[str, str]] = {}
 
     # --- the constitutive law ------------------------------------------------------------
     @abc.abstractmethod

@@ -84,6 +84,9 @@ class TabulatedSoil(AbstractSoil):
     yield_cap: Float[Array, ""] = eqx.field(converter=_array, default=float("inf"))
 
     model_name: ClassVar[str] = "tabulated"
+    units: ClassVar[dict[str, str]] = {
+        "rho0": "kg/m³", "pressure": "Pa", "c_unload": "m/s", "G": "Pa", "cohesion": "Pa",
+        "yield_cap": "Pa"}
     fit_transforms: ClassVar[dict[str, tuple]] = {
         "rho0": ("log", 1760.0),
         "c_unload": ("log", 3500.0),
