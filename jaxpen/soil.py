@@ -1,4 +1,6 @@
-"""Grigoryan's model of soft soil (sand), as pure differentiable JAX functions.
+"""Grigoryan's model of soft soil (sand), as pure differentiable JAX functions, and
+:class:`SandParams`, its implementation of the soil-model interface
+:class:`jaxpen.soil_model.AbstractSoil` (the default soil of every solver).
 
 Every function broadcasts over arrays of densities / pressures and is differentiable with
 respect to every field of :class:`SandParams`.  Conventions (docs/design.md): SI units,
