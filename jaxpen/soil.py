@@ -34,9 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._util import as_float_array as _array, is_traced, safe_sqrt
+from ._util import as_float_array as _array, safe_sqrt
 from .soil_model import AbstractSoil, radial_return as _radial_return, register_soil
-from .soil_model import constant_names, second_invariant
+from .soil_model import batch_problems, second_invariant
 
 __all__ = [
     "SandParams",
@@ -157,11 +157,6 @@ class SandParams(AbstractSoil):
     #: the paper's six constants
     default_free: ClassVar[tuple[str, ...]] = ("M", "n", "A", "B", "G", "alpha")
 
-    def __check_init__(self):
-        # Validation only when the values are concrete: inside jit/vmap the fields are tracers
-        # (and equinox rebuilds modules without calling __init__ anyway).
-        check_params(self)
-
     # --- AbstractSoil ----------------------------------------------------------------------
     def loading_curve(self, rho):
         return _loading(rho, self)
@@ -193,9 +188,6 @@ class SandParams(AbstractSoil):
     def problems(self):
         return params_problems(self)
 
-    def check_density(self, rho):
-        check_density_if_concrete(rho, self)
-
     def density_limit_hint(self) -> str:
         return (f"it is the Hugoniot's safe strain eps = {HUGONIOT_LIMIT_FRACTION}/B (the shock "
                 "adiabat is singular at eps = 1/B); lower the impact velocity or use a smaller B")
@@ -221,30 +213,13 @@ def params_problems(p: SandParams) -> list[str]:
     tangent-line limiter included) — exactly, from the Bernstein coefficients of the Bézier
     junction, the only piece that can fail.
     """
-    leaves = {k: getattr(p, k) for k in constant_names(p)}
-    if is_traced(leaves):
-        return []
-    try:
-        v = {k: np.asarray(x, dtype=float) for k, x in leaves.items()}
-        shape = np.broadcast_shapes(*(x.shape for x in v.values()))
-    except (TypeError, ValueError) as err:
-        return [f"the constants must be numbers (or arrays of one batch shape): {err}"]
-    if not shape:
-        return _member_problems({k: float(x) for k, x in v.items()})
-    for idx in np.ndindex(*shape):
-        member = {k: float(np.broadcast_to(x, shape)[idx]) for k, x in v.items()}
-        out = _member_problems(member)
-        if out:
-            return [f"batch member {idx}: {msg}" for msg in out]
-    return []
+    return batch_problems(p, _member_problems)
 
 
 def check_params(p: SandParams) -> None:
     """Raise ``ValueError`` (one line, naming the constant and the fix) for unusable constants;
-    see :func:`params_problems`."""
-    problems = params_problems(p)
-    if problems:
-        raise ValueError("invalid SandParams: " + "; ".join(problems))
+    see :func:`params_problems` (:meth:`AbstractSoil.check`)."""
+    p.check()
 
 
 def _member_problems(v: dict) -> list[str]:
@@ -464,7 +439,7 @@ def loading_pressure(rho: ArrayLike, params: SandParams) -> Array:
         ``HUGONIOT_LIMIT_FRACTION / B`` the curve continues along its tangent (documented
         limiter); called with concrete arrays outside jit, such densities raise ``ValueError``.
     """
-    check_density_if_concrete(rho, params)
+    params.check_density(rho)
     return _loading(rho, params)[0]
 
 
@@ -486,22 +461,15 @@ def hugoniot_limit_density(params: SandParams) -> Array:
     return params.rho0 / (1.0 - HUGONIOT_LIMIT_FRACTION / params.B)
 
 
-def check_density(rho, params: SandParams) -> None:
-    """Raise ``ValueError`` if any concrete density lies past the Hugoniot's safe strain."""
-    rho_np = np.asarray(rho)
-    lim = float(hugoniot_limit_density(params))
-    if rho_np.size and np.nanmax(rho_np) > lim:
-        raise ValueError(
-            f"density {np.nanmax(rho_np):.1f} kg/m^3 is past the Hugoniot's safe strain "
-            f"(eps = {HUGONIOT_LIMIT_FRACTION}/B, rho = {lim:.1f} kg/m^3; the shock adiabat is "
-            f"singular at eps = 1/B). Lower the impact velocity or use a smaller B.")
+def check_density(rho, params: AbstractSoil) -> None:
+    """Raise ``ValueError`` if any concrete density (kg/m³) lies past the model's density limit
+    (for the sand the Hugoniot's safe strain); nothing for traced values
+    (:meth:`AbstractSoil.check_density`)."""
+    params.check_density(rho)
 
 
-def check_density_if_concrete(rho, params) -> None:
-    """:func:`check_density` when ``rho`` and the constants are concrete; nothing under jit."""
-    if is_traced(rho, params.rho0, params.B):
-        return
-    check_density(rho, params)
+#: the same check, by the name it had when only traced values were skipped
+check_density_if_concrete = check_density
 
 
 # ----------------------------------------------------------------------------------------------

@@ -38,7 +38,8 @@ from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from ._util import is_traced
 
-__all__ = ["AbstractSoil", "SOIL_MODELS", "constant_names", "register_soil", "soil_from_dict",
+__all__ = ["AbstractSoil", "SOIL_MODELS", "batch_problems", "constant_names", "register_soil",
+           "soil_from_dict",
            "load_soil", "second_invariant", "radial_return", "jaumann_update"]
 
 
@@ -104,8 +105,9 @@ class AbstractSoil(eqx.Module):
 
     Every implementation has an initial density ``rho0`` (kg/m³) and a shear modulus ``G``
     (Pa); the rest is its own.  Subclasses are final (equinox's abstract/final pattern) and
-    implement the abstract methods below; :meth:`deviator_update`, :meth:`check_density`,
-    :meth:`replace` and :meth:`problems` come with the interface.
+    implement the abstract methods below and :meth:`problems`; validation at construction
+    (:meth:`check`), :meth:`deviator_update`, :meth:`check_density` and :meth:`replace` come
+    with the interface.
 
     Class attributes:
         fit_transforms: ``{field: ("log", x_ref) | ("logit", lo, hi)}``: the constants a
@@ -159,6 +161,17 @@ class AbstractSoil(eqx.Module):
         of every shock solve; a concrete state past it is refused (:meth:`check_density`)."""
 
     # --- shared by every model -----------------------------------------------------------
+    def __check_init__(self):
+        # Runs for every implementation (equinox calls each class's __check_init__): concrete
+        # constants are validated at construction; traced ones (inside jit/vmap) are not.
+        self.check()
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming every :meth:`problems` of the constants (with the fix)."""
+        problems = self.problems()
+        if problems:
+            raise ValueError(f"invalid {type(self).__name__}: " + "; ".join(problems))
+
     def deviator_update(self, s: ArrayLike, velocity_gradient: ArrayLike,
                         hoop_rate: ArrayLike, dt: ArrayLike,
                         p: ArrayLike | None = None) -> Array:
@@ -215,6 +228,34 @@ class AbstractSoil(eqx.Module):
             value = np.asarray(getattr(self, name), dtype=float)
             out[name] = value.tolist() if value.ndim else float(value)
         return out
+
+
+def batch_problems(soil, member_problems, tables: tuple[str, ...] = ()) -> list[str]:
+    """The problems of ``soil``'s concrete constants, batch member by batch member.
+
+    A batch is constants with leading axes (for ``vmap``): each member is checked on its own by
+    ``member_problems({name: value}) -> list[str]``, where a scalar constant is a Python float
+    and a field named in ``tables`` a 1-D array.  Returns the first failing member's lines,
+    prefixed with its index in a batch; ``[]`` for usable or traced constants.
+    """
+    leaves = {f: getattr(soil, f) for f in constant_names(soil)}
+    if is_traced(leaves):
+        return []
+    core = {f: 1 if f in tables else 0 for f in leaves}
+    try:
+        v = {f: np.asarray(x, dtype=float) for f, x in leaves.items()}
+        batch = np.broadcast_shapes(*(x.shape[:x.ndim - core[f]] for f, x in v.items()))
+    except (TypeError, ValueError) as err:
+        return [f"the constants must be numbers (or arrays of one batch shape): {err}"]
+    for idx in np.ndindex(*batch):
+        member = {}
+        for f, x in v.items():
+            value = np.broadcast_to(x, batch + x.shape[x.ndim - core[f]:])[idx]
+            member[f] = value if core[f] else float(value)
+        out = member_problems(member)
+        if out:
+            return [f"batch member {idx}: {m}" for m in out] if batch else out
+    return []
 
 
 def constant_names(soil) -> tuple[str, ...]:

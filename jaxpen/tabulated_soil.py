@@ -27,8 +27,8 @@ from jaxtyping import Array, Float
 
 import equinox as eqx
 
-from ._util import as_float_array as _array, is_traced
-from .soil_model import AbstractSoil, constant_names, register_soil
+from ._util import as_float_array as _array
+from .soil_model import AbstractSoil, batch_problems, register_soil
 
 __all__ = ["TabulatedSoil", "TabulatedHistory"]
 
@@ -96,11 +96,6 @@ class TabulatedSoil(AbstractSoil):
     }
     default_free: ClassVar[tuple[str, ...]] = ("friction", "G", "c_unload")
 
-    def __check_init__(self):
-        problems = self.problems()
-        if problems:
-            raise ValueError("invalid TabulatedSoil: " + "; ".join(problems))
-
     # --- the loading curve -----------------------------------------------------------------
     def _segment(self, eps):
         """Index ``k`` of the table segment ``[eps_k, eps_k+1]`` holding ``eps`` (with the
@@ -156,22 +151,7 @@ class TabulatedSoil(AbstractSoil):
         """Finite constants, signs, an increasing table inside (0, 1) and a relief line
         stiffer than every loading segment.  Concrete values only; a batch of constants (a
         leading axis, for ``vmap``) is checked member by member."""
-        names = constant_names(self)
-        if is_traced([getattr(self, f) for f in names]):
-            return []
-        v = {f: np.asarray(getattr(self, f), dtype=float) for f in names}
-        core = {f: (1 if f in ("strain", "pressure") else 0) for f in names}
-        try:
-            batch = np.broadcast_shapes(*(x.shape[:x.ndim - core[f]] for f, x in v.items()))
-        except ValueError as err:
-            return [f"the constants must share one batch shape: {err}"]
-        for idx in np.ndindex(*batch):
-            member = {f: np.broadcast_to(x, batch + x.shape[x.ndim - core[f]:])[idx]
-                      for f, x in v.items()}
-            out = _member_problems(member)
-            if out:
-                return [f"batch member {idx}: {m}" for m in out] if batch else out
-        return []
+        return batch_problems(self, _member_problems, tables=("strain", "pressure"))
 
 
 def _member_problems(v: dict) -> list[str]:
