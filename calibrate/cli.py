@@ -202,7 +202,7 @@ def main(argv=None) -> int:
 
     from .fit import fit
     from .state import StateMismatch
-    from .model import make_model
+    from .model import MODELS, make_model
     from .report import summary_table, write_report
 
     problems = _option_problems(args)
@@ -220,9 +220,10 @@ def main(argv=None) -> int:
             base.replace(**start)  # a usable soil to start from (finite, monotone)
         except ValueError as err:
             problems.append(f"--start: {err}")
-    if args.model == "analytic" and not isinstance(base, SandParams):
-        problems.append(f"--model analytic is the paper's relations for its sand; fit a "
-                        f"{type(base).__name__} with --model mpm or piston")
+    try:
+        MODELS[args.model].check_soil(base)
+    except ValueError as err:
+        problems.append(f"--model {args.model}: {err}")
     tests = None
     try:
         tests = data_mod.load_tests(args.data, nose=args.nose, half_angle_deg=args.half_angle,
@@ -244,9 +245,10 @@ def main(argv=None) -> int:
             for m in models:
                 _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force, base)
             model = models[-1]
-            # the analytic surrogate starts the chain for the paper's sand only
-            stages = ([Stage(make_model("analytic"), max_iter=args.max_iter)]
-                      if isinstance(base, SandParams) else [])
+            # the analytic surrogate starts the chain where it can predict with the soil
+            surrogate = make_model("analytic")
+            stages = ([Stage(surrogate, max_iter=args.max_iter)]
+                      if surrogate.predicts_with(base) else [])
             stages += [Stage(m, max_iter=args.max_iter, jacobian=args.jacobian or "exact")
                        for m in models]
             staged = fit_stages(tests, stages, free=free, start=start or None, base=base,

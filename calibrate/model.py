@@ -62,11 +62,17 @@ class Model(abc.ABC):
     #: the soil models it can predict with (``None``: any :class:`AbstractSoil`)
     soil_models: tuple[type, ...] | None = None
 
-    def check_soil(self, soil: AbstractSoil) -> None:
+    @classmethod
+    def predicts_with(cls, soil: AbstractSoil) -> bool:
+        """Whether this model can predict with ``soil``'s model."""
+        return cls.soil_models is None or isinstance(soil, cls.soil_models)
+
+    @classmethod
+    def check_soil(cls, soil: AbstractSoil) -> None:
         """``ValueError`` if this model cannot predict with ``soil``'s model."""
-        if self.soil_models is not None and not isinstance(soil, self.soil_models):
-            names = ", ".join(c.__name__ for c in self.soil_models)
-            raise ValueError(f"model '{self.name}' predicts with {names} only (got "
+        if not cls.predicts_with(soil):
+            names = ", ".join(c.__name__ for c in cls.soil_models)
+            raise ValueError(f"model '{cls.name}' predicts with {names} only (got "
                              f"{type(soil).__name__}); use the 'mpm' or 'piston' model")
 
     @abc.abstractmethod

@@ -181,7 +181,7 @@ def _prepare(args, velocities, snapshot_times=()):
     _check_args(args)
     params = load_soil(args.soil) if args.soil else SandParams()
     cfg = _config(args, max_velocity=max(velocities), snapshot_times=snapshot_times,
-                  soil=params)
+                  soil=params if args.soil else None)
     validation.check_run(cfg, params, velocities, args.friction)
     cost = validation.estimate_cost(cfg, batch=len(velocities))
     print(f"estimate: {cost.summary()}")
@@ -206,7 +206,7 @@ _CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
 
 
 def _config(args, max_velocity, snapshot_times=(), soil=None):
-    from . import contact, problems
+    from . import analytic, contact, problems
     from .config import Outputs
     from .drives import ConstantVelocity, FreeFlight
 
@@ -220,18 +220,9 @@ def _config(args, max_velocity, snapshot_times=(), soil=None):
                                   outputs=Outputs(snapshot_times=tuple(snapshot_times)),
                                   contact=getattr(contact, _CONTACTS[args.contact])(),
                                   dtype="float32" if args.float32 else "float64",
-                                  wave_speed=_wave_speed(soil, max_velocity))
-
-
-def _wave_speed(soil, max_velocity):
-    """``SimConfig.wave_speed`` for a soil read from ``--soil``: its own bound (``None``, the
-    default sand's, for the default sand)."""
-    from . import analytic
-    from .soil import SandParams
-
-    if soil is None or (type(soil) is SandParams and soil.to_dict() == SandParams().to_dict()):
-        return None
-    return analytic.max_wave_speed(max_velocity, soil)
+                                  # a soil from --soil: the time step for its own waves
+                                  wave_speed=(None if soil is None else
+                                              analytic.max_wave_speed(max_velocity, soil)))
 
 
 def _measure(result, width):
