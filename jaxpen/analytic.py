@@ -50,7 +50,11 @@ __all__ = [
 _Q_GRID = 256
 
 _ROOT_RTOL = 1e-15
-_ROOT_ATOL = 1e-11  # kg/m³ (and Pa-free: the unknown is always a density)
+#: optimistix' Bisection stops only when both the bracket (kg/m³: the unknown is always a
+#: density) and |residual| are below this, so every residual is written dimensionless (relative
+#: to its target): a residual in Pa or m²/s² never falls below 1e-11 and the search would run
+#: to ``max_steps`` (it did: 256 halvings where ~47 reach the tolerance)
+_ROOT_ATOL = 1e-11
 
 
 def _is_concrete(*xs) -> bool:
@@ -199,7 +203,8 @@ class ShockState(eqx.Module):
 
 
 def _bisect_root(fn, lower, upper, args):
-    """Scalar root of increasing ``fn(y, args)`` on ``[lower, upper]``; IFT derivatives."""
+    """Scalar root of increasing, dimensionless ``fn(y, args)`` on ``[lower, upper]``; IFT
+    derivatives."""
     solver = optx.Bisection(rtol=_ROOT_RTOL, atol=_ROOT_ATOL, flip=False)
     adjoint = optx.ImplicitAdjoint()  # derivatives by the implicit function theorem
     sol = optx.root_find(fn, solver, 0.5 * (lower + upper), args,
@@ -210,8 +215,8 @@ def _bisect_root(fn, lower, upper, args):
 
 
 def _rayleigh_residual(rho, args):
-    u, params = args
-    return _uniaxial_stress(rho, params) * (1.0 / params.rho0 - 1.0 / rho) - u**2
+    u, params = args  # dimensionless (see _ROOT_ATOL): the Rayleigh line over U²
+    return _uniaxial_stress(rho, params) * (1.0 / params.rho0 - 1.0 / rho) / u**2 - 1.0
 
 
 def _check_positive(name, value):
@@ -322,8 +327,8 @@ def max_wave_speed(max_velocity: float, params: AbstractSoil | None = None) -> f
 
 
 def _loading_residual(rho, args):
-    p_target, params = args
-    return params.loading_curve(rho)[0] - p_target
+    p_target, params = args  # dimensionless (see _ROOT_ATOL)
+    return params.loading_curve(rho)[0] / p_target - 1.0
 
 
 def loading_density(pressure: ArrayLike, params: SandParams) -> Array:

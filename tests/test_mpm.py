@@ -76,50 +76,47 @@ def _mean_force(params, friction=0.0):
 
 def test_jvp_and_grad_match_finite_differences():
     """Forward mode (jacfwd = batched jvp) of the mean force, the mean contact pressure and the
-    mean snapshot density against central differences (the force for each calibrated constant,
-    the two recorded outputs for M), and reverse mode (checkpointed scan) against forward mode
-    to round-off, through all three outputs at once: one reverse-mode compilation, which
-    dominates the cost of the check."""
+    mean snapshot density of a cone with wall friction against central differences (the force
+    for each calibrated constant and the friction coefficient, the two recorded outputs for M),
+    and reverse mode (checkpointed scan) against forward mode to round-off, through all three
+    outputs at once; reverse mode also at zero friction, where it must be finite.  One
+    forward-mode and one reverse-mode compilation serve every input: they dominate the cost."""
     names = ["M", "n", "A", "B", "G", "alpha"]
-    cfg = dataclasses.replace(TINY, outputs=jaxpen.Outputs(pressure_bins=4,
-                                                           snapshot_times=(3e-6,)))
+    cfg = dataclasses.replace(TINY, nose=jaxpen.Cone(0.005, 30.0),
+                              outputs=jaxpen.Outputs(pressure_bins=4, snapshot_times=(3e-6,)))
 
-    def observed(params):
-        res = jaxpen.simulate(cfg, params, 276.0)
+    def observed(params, friction):
+        res = jaxpen.simulate(cfg, params, 276.0, friction)
         return jnp.stack([jnp.mean(res.force[2:]),
                           jnp.mean(res.contact_pressure.pressure[2:]) * 1e-8,
                           jnp.mean(res.snapshots.density) * 1e-3])
 
-    def of_x(x):  # tangents of the six calibrated constants only (not all 16 fields)
-        return observed(PARAMS.replace(**dict(zip(names, x))))
+    def of_x(x):  # tangents of the six calibrated constants and friction (not all 16 fields)
+        return observed(PARAMS.replace(**dict(zip(names, x[:-1]))), x[-1])
 
-    x0 = jnp.array([float(getattr(PARAMS, name)) for name in names])
-    fwd = np.asarray(jax.jacfwd(of_x)(x0))  # (output, constant)
+    x0 = jnp.array([float(getattr(PARAMS, name)) for name in names] + [0.3])
+    fwd = np.asarray(jax.jacfwd(of_x)(x0))  # (output, input)
     # reverse mode of one weighted sum in which each output weighs alike: an error in any
     # output's adjoint shows against forward mode
     weights = 1.0 / np.abs(fwd).max(axis=1)
-    rev = np.asarray(jax.grad(lambda x: jnp.dot(jnp.asarray(weights), of_x(x)))(x0))
+    grad = jax.grad(lambda x: jnp.dot(jnp.asarray(weights), of_x(x)))
+    rev = np.asarray(grad(x0))
     assert np.all(np.isfinite(fwd)) and np.all(np.isfinite(rev))
     np.testing.assert_allclose(rev, weights @ fwd, rtol=1e-6, atol=1e-9)
-    for i, name in enumerate(names):
-        fd = central_difference(lambda x: observed(with_field(PARAMS, name, x)), float(x0[i]),
-                                rel_step=1e-5 if name != "M" else 1e-4)
+    # zero friction: no sliding resistance at all, the safe forms keep the gradient finite
+    assert np.all(np.isfinite(np.asarray(grad(x0.at[-1].set(0.0)))))
+    for i, name in enumerate(names + ["friction"]):
+        if name == "friction":
+            fd = central_difference(lambda k: observed(PARAMS, k), 0.3, abs_step=1e-4)
+        else:
+            fd = central_difference(lambda x: observed(with_field(PARAMS, name, x), 0.3),
+                                    float(x0[i]), rel_step=1e-5 if name != "M" else 1e-4)
         assert abs(fd[0]) > 0, name
         np.testing.assert_allclose(fwd[0, i], fd[0], rtol=1e-3, err_msg=name)
         if name == "M":  # the contact pressure (binned) and the snapshot density
             pressure_and_density = fwd[1, i] + fwd[2, i]
             assert pressure_and_density != 0
             np.testing.assert_allclose(pressure_and_density, fd[1] + fd[2], rtol=2e-2)
-
-
-def test_grad_wrt_friction_finite_and_matches_fd():
-    cfg = dataclasses.replace(TINY, nose=jaxpen.Cone(0.005, 30.0))
-    f = lambda k: jnp.mean(jaxpen.simulate(cfg, PARAMS, 276.0, k).force[2:])  # noqa: E731
-    for k0 in (0.0, 0.3):
-        g = float(jax.grad(f)(jnp.asarray(k0)))
-        assert np.isfinite(g)
-    fd = float(central_difference(f, 0.3, abs_step=1e-4))
-    np.testing.assert_allclose(g, fd, rtol=0.02, atol=1e-3 * abs(float(f(0.3))))
 
 
 def test_free_flight_work_equals_kinetic_energy_loss():
