@@ -71,6 +71,9 @@ def main():
     ap.add_argument("--identify", action="store_true", help="singular values for all six")
     ap.add_argument("--identify-only", action="store_true", help="skip the timings")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--batch-spread", type=float, default=2.1,
+                    help="MPMModel batch_spread (the demo's: 2.1, one batch per nose; 1: every "
+                         "velocity its own run)")
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
     a = ap.parse_args()
@@ -85,7 +88,7 @@ def main():
         print(f"reference forward (flat, 276 m/s, 10 cells/R, 150 µs): {t_ref:.2f} s")
     ratio = (lambda t: f" = {t / t_ref:.1f} × reference") if t_ref else (lambda t: "")
     for res in (int(c) for c in a.resolutions.split(",")):
-        model = calibrate.MPMModel(resolution=res)
+        model = calibrate.MPMModel(resolution=res, batch_spread=a.batch_spread)
         key = model.static_key(tests, params)
         print(f"\n{res} cells/R: time step sized for waves at {key:.0f} m/s")
         groups = {}
