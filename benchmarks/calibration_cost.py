@@ -71,9 +71,9 @@ def main():
     ap.add_argument("--identify", action="store_true", help="singular values for all six")
     ap.add_argument("--identify-only", action="store_true", help="skip the timings")
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--batch-spread", type=float, default=2.1,
-                    help="MPMModel batch_spread (the demo's: 2.1, one batch per nose; 1: every "
-                         "velocity its own run)")
+    ap.add_argument("--batch-spread", type=float, default=1.0,
+                    help="MPMModel batch_spread (default 1, the model's and the demo's: every "
+                         "velocity its own run; 2.1: one batch per nose)")
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
     a = ap.parse_args()

@@ -17,7 +17,7 @@ start 30 % off, three stages each start from the previous answer (:mod:`calibrat
 
 1. the analytic surrogate (seconds), on the rows it can predict;
 2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, then Broyden
-   updates, six iterations at most;
+   updates, four iterations at most;
 3. the MPM model at 6 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
    iterations at most.
 
@@ -83,14 +83,13 @@ def mpm_demo(a) -> int:
     print("Stages: analytic surrogate, then MPM at "
           + " and ".join(f"{c} cells/R" for c in a.resolutions)
           + ", each from the previous answer; start 30 % off the truth\n")
-    # Each nose's three velocities run as one vmapped batch (batch_spread 2.1 covers 200-400 m/s):
-    # fewer compilations, which outweighs the slower tests' extra steps for a short fit.  Every
+    # Each test runs on its own, as long and as deep as it needs (the model's default).  Every
     # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
     # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
     stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
-    budget = [a.max_iter or (3 if k == len(a.resolutions) - 1 else 6)
+    budget = [a.max_iter or (3 if k == len(a.resolutions) - 1 else 4)
               for k in range(len(a.resolutions))]
-    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c, batch_spread=2.1),
+    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c),
                                max_iter=n_it, jacobian="broyden")
                for c, n_it in zip(a.resolutions, budget)]
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
@@ -132,7 +131,7 @@ def main(argv=None) -> int:
     p.add_argument("--resolutions", default=",".join(map(str, MPM_RESOLUTIONS)),
                    help="MPM cells per radius of the MPM stages, coarse to fine (default 4,6)")
     p.add_argument("--max-iter", type=int, default=None,
-                   help="iterations per MPM stage (default 6 at the coarse resolution(s), 3 at "
+                   help="iterations per MPM stage (default 4 at the coarse resolution(s), 3 at "
                         "the finest; analytic 30)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))
     p.add_argument("--resume", action="store_true")

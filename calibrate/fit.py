@@ -286,11 +286,18 @@ class _Progress:
             self.bar.close()
 
 
+#: refused trials (constants that are not a usable soil) within one LM iteration before the
+#: fit stops on the edge of the usable soils
+_MAX_REFUSALS = 30
+
+
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=3.0, broyden=False, J0=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
-    An iteration is one trial step, accepted or rejected; the saved state (``u``, ``lam``,
+    An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
+    usable soil is refused and retried with more damping within the iteration, see
+    ``_MAX_REFUSALS``); the saved state (``u``, ``lam``,
     ``nu``) determines the rest of the run, and ``r, J`` are recomputed from ``u`` on resume
     (the same deterministic function, so the same numbers).  With ``broyden`` a trial costs
     a forward evaluation only and ``J`` follows Broyden's update; ``r`` and ``J`` are then
@@ -331,22 +338,44 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         # dimensionless log / logit coordinate, and diag(H) scaling would make steps along
         # weakly-sensitive constants huge, throwing them into the flat tails of their
         # transforms where the gradient vanishes.  The cap bounds one step (a factor e^3).
-        step = np.linalg.solve(H + lam * np.eye(len(u)), -g)
-        big = np.max(np.abs(step))
-        if big > max_step:
-            step = step * (max_step / big)
-        u_try = u + step
-        unusable = ev.soil_problems(u_try)
-        if unusable:  # refused before running anything: it could only go unstable
-            r_try, unstable = np.full_like(r, np.nan), []
-            report.warn(f"  trial step rejected: not a usable soil ({unusable[0]})")
-        else:
-            r_try = trial(u_try)
-            unstable = ev.unstable_rows(r_try)
-            if unstable:
-                report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
-        loss_try = 0.5 * float(r_try @ r_try) if not (unstable or unusable) else math.inf
-        if broyden and not (unstable or unusable):  # secant update along the step taken
+        # A trial in constants that are not a usable soil (a non-monotone loading curve, ...)
+        # is refused before anything runs and retried with more damping, which turns the step
+        # toward steepest descent and shortens it.  A refusal costs no solver run, so it is not
+        # an iteration: a fit whose optimum lies on the edge of the usable soils (a coarse
+        # model softening the sand) moves along that edge instead of spending its iteration
+        # budget on refused steps.
+        refusals, why = 0, None
+        while True:
+            step = np.linalg.solve(H + lam * np.eye(len(u)), -g)
+            big = np.max(np.abs(step))
+            if big > max_step:
+                step = step * (max_step / big)
+            u_try = u + step
+            unusable = ev.soil_problems(u_try)
+            if not unusable or refusals == _MAX_REFUSALS or lam > 1e16:
+                break
+            refusals, why = refusals + 1, why or unusable[0]
+            lam, nu = lam * nu, nu * 2.0
+        if refusals:
+            report.warn(f"  {refusals} trial step(s) refused, more damping each: not a usable "
+                        f"soil ({why})")
+        if unusable:  # every damping tried leaves the usable soils: u is on their edge
+            state["iteration"] += 1
+            state["converged"] = True
+            state["message"] = ("stopped on the edge of the usable soils: the data pull the "
+                                f"constants past it ({unusable[0]})")
+            state["history"].append({"iteration": state["iteration"], "loss": loss,
+                                     "accepted": False, "lam": lam, "refusals": refusals,
+                                     "unusable_soil": unusable[0]})
+            _save(state_path, state, callback)
+            report(state["iteration"], u, loss, {"lam": f"{lam:.1e}"})
+            break
+        r_try = trial(u_try)
+        unstable = ev.unstable_rows(r_try)
+        if unstable:
+            report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
+        loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
+        if broyden and not unstable:  # secant update along the step taken
             J = J + np.outer(r_try - r - J @ step, step) / float(step @ step)
         predicted = -(g @ step + 0.5 * step @ H @ step)
         rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
@@ -377,8 +406,8 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
             state["r"], state["J"] = r.tolist(), J.tolist()
         state["history"].append({"iteration": state["iteration"], "loss": loss,
                                  "accepted": accepted, "lam": state["lam"],
-                                 **({"unstable": unstable} if unstable else {}),
-                                 **({"unusable_soil": unusable[0]} if unusable else {})})
+                                 **({"refusals": refusals} if refusals else {}),
+                                 **({"unstable": unstable} if unstable else {})})
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:

@@ -208,7 +208,13 @@ class MPMModel(Model):
     ``margin`` (10 %), capped at ``max_duration``; the soil is as deep as its own travel plus
     eight radii.  Velocities of one nose run together (``jax.vmap``) only while the slowest of
     the batch needs at most ``batch_spread`` times the duration of the fastest, so that a
-    100 m/s test does not make the 400 m/s tests of its nose run four times too long.
+    100 m/s test does not make the 400 m/s tests of its nose run four times too long.  The
+    default, 1, runs every velocity on its own: on a CPU a vmapped batch costs what its runs
+    cost one after another, and each member runs for the slowest one's duration in the soil
+    depth that the fastest one's travel over that duration needs.  Measured on 2 CPU cores, the
+    demo's cone at 200, 300 and 400 m/s, 4 cells per radius: one batch 18.6 s forward and
+    128 s for ``jacfwd`` over three constants, three runs 8.5 s and 57 s; compilation
+    6-18 s either way.  A larger spread (fewer compilations) pays on an accelerator.
 
     The time step follows the trial constants: it is sized for the fastest wave the trial soil
     carries (:func:`jaxpen.analytic.max_wave_speed` at the batch's fastest body), rounded up
@@ -224,7 +230,8 @@ class MPMModel(Model):
         filter_width: Gaussian filter width, s, for peak and quasi-steady forces.
         max_duration: upper bound on the simulated time, s (cost control; a slow test whose
             window is not reached gets the clipped window of ``signals.default_window``).
-        batch_spread: largest ratio of durations within one vmapped batch.
+        batch_spread: largest ratio of durations within one vmapped batch (default 1: one
+            run per velocity).
         wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
         config_overrides: extra ``SimConfig`` fields (e.g. ``container_radius``).
     """
@@ -234,7 +241,7 @@ class MPMModel(Model):
     margin = 0.1
 
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
-                 max_duration: float = 400e-6, batch_spread: float = 1.5,
+                 max_duration: float = 400e-6, batch_spread: float = 1.0,
                  wave_speed_ratio: float = 1.15, **config_overrides):
         from jaxpen import signals
         if not batch_spread >= 1.0:

@@ -1,6 +1,7 @@
 """calibrate.fit: transforms, the Jacobian against finite differences, resume = uninterrupted,
 and twin experiments with the fast surrogates (what each can identify)."""
 
+import dataclasses
 import json
 
 import jax
@@ -113,6 +114,22 @@ def test_fit_jacobian_equals_central_differences(model, names):
         fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
         scale = np.max(np.abs(J[:, i])) + 1e-300
         assert np.max(np.abs(J[:, i] - fd)) / scale < 2e-5, name
+
+
+def test_steps_out_of_the_usable_soils_are_refused_without_an_iteration():
+    """Data a fifth as strong as the toy's sand want a Hugoniot so soft (A alone free) that the
+    loading curve stops being monotone: the LM refuses each trial past that edge before
+    running it and retries with more damping within the same iteration, so it converges onto
+    the edge (1 % further is unusable) within its budget."""
+    weak = TestSet(tuple(dataclasses.replace(m, value=0.2 * m.value,
+                                             uncertainty=0.2 * m.uncertainty)
+                         for m in toy_tests()))
+    r = calibrate.fit(weak, ToyModel(), free=("A",), progress=False, max_iter=60)
+    assert r.converged and any(h.get("refusals") for h in r.history)
+    assert all(h["accepted"] for h in r.history)  # no iteration spent on a refused trial
+    assert not SandParams().replace(A=r.params["A"]).problems()
+    with pytest.raises(ValueError, match="not monotone"):
+        SandParams().replace(A=0.99 * r.params["A"])
 
 
 def test_noise_free_toy_twin_recovers_all_six_tightly():

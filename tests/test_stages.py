@@ -23,7 +23,8 @@ R = 0.01
 # ---- the MPM model's plan ------------------------------------------------------------------
 
 def test_each_velocity_runs_only_as_long_as_it_needs():
-    model = calibrate.MPMModel(resolution=4)
+    assert calibrate.MPMModel().batch_spread == 1.0  # by default every velocity on its own
+    model = calibrate.MPMModel(resolution=4, batch_spread=1.5)
     nose = jaxpen.FlatNose(R)
     d = {v: model.duration(nose, v) for v in (100.0, 150.0, 400.0, 600.0)}
     # the window ends after nose length + 2 diameters of travel; 10 % margin

@@ -186,9 +186,9 @@ def test_corrupted_values_and_missing_optimiser_state(tmp_path):
 
 
 def test_mpm_fit_over_the_memory_budget_is_refused(tmp_path, capsys):
-    close = HEADER + "flat,,190,peak_force,106000,3300,syn\nflat,,200,peak_force,111856,3300,syn\n"
-    code, err = run([write(tmp_path, close), "--model", "mpm", "--resolution", "60",
+    rows = HEADER + ("flat,,200,peak_force,111856,3300,syn\n"
+                     "flat,,200,quasi_steady_force,60000,3000,syn\n")  # one run
+    code, err = run([write(tmp_path, rows), "--model", "mpm", "--resolution", "100",
                      "--out", str(tmp_path / "o"), "--no-progress"], capsys)
     assert code == 2 and len(err) == 1 and "over the 8 GiB memory budget" in err[0], err
-    assert "× 2 runs" in err[0]  # the two velocities of one batch (similar durations), vmapped
     assert not (tmp_path / "o" / "fit_state.json").exists()
