@@ -359,47 +359,47 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         if refusals:
             report.warn(f"  {refusals} trial step(s) refused, more damping each: not a usable "
                         f"soil ({why})")
+        unstable = []
         if unusable:  # every damping tried leaves the usable soils: u is on their edge
-            state["iteration"] += 1
+            report.warn(f"  trial step rejected: not a usable soil ({unusable[0]})")
+            accepted = False
+            state["lam"], state["nu"] = lam, nu
             state["converged"] = True
             state["message"] = ("stopped on the edge of the usable soils: the data pull the "
                                 f"constants past it ({unusable[0]})")
-            state["history"].append({"iteration": state["iteration"], "loss": loss,
-                                     "accepted": False, "lam": lam, "refusals": refusals,
-                                     "unusable_soil": unusable[0]})
-            _save(state_path, state, callback)
-            report(state["iteration"], u, loss, {"lam": f"{lam:.1e}"})
-            break
-        r_try = trial(u_try)
-        unstable = ev.unstable_rows(r_try)
-        if unstable:
-            report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
-        loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
-        if broyden and not unstable:  # secant update along the step taken
-            J = J + np.outer(r_try - r - J @ step, step) / float(step @ step)
-        predicted = -(g @ step + 0.5 * step @ H @ step)
-        rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
-        accepted = bool(rho > 1e-4)
-        state["iteration"] += 1
-        if accepted:
-            decrease = loss - loss_try
-            u = u_try
-            r, J = (r_try, J) if broyden else ev.residuals_and_jacobian(u)
-            loss = 0.5 * float(r @ r)
-            state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-            state["nu"] = 2.0
-            g_new = J.T @ r
-            if decrease <= ftol * max(loss, 1e-300) or loss == 0.0:
-                state["converged"], state["message"] = True, "relative loss decrease below ftol"
-            elif np.max(np.abs(step)) < xtol:
-                state["converged"], state["message"] = True, "step below xtol"
-            elif np.max(np.abs(g_new)) < gtol:
-                state["converged"], state["message"] = True, "gradient below gtol"
         else:
-            state["lam"] = lam * nu
-            state["nu"] = nu * 2.0
-            if state["lam"] > 1e16:
-                state["converged"], state["message"] = True, "damping diverged (no descent step)"
+            r_try = trial(u_try)
+            unstable = ev.unstable_rows(r_try)
+            if unstable:
+                report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
+            loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
+            if broyden and not unstable:  # secant update along the step taken
+                J = J + np.outer(r_try - r - J @ step, step) / float(step @ step)
+            predicted = -(g @ step + 0.5 * step @ H @ step)
+            rho = (loss - loss_try) / predicted if predicted > 0 else -1.0
+            accepted = bool(rho > 1e-4)
+            if accepted:
+                decrease = loss - loss_try
+                u = u_try
+                r, J = (r_try, J) if broyden else ev.residuals_and_jacobian(u)
+                loss = 0.5 * float(r @ r)
+                state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                state["nu"] = 2.0
+                g_new = J.T @ r
+                if decrease <= ftol * max(loss, 1e-300) or loss == 0.0:
+                    state["converged"] = True
+                    state["message"] = "relative loss decrease below ftol"
+                elif np.max(np.abs(step)) < xtol:
+                    state["converged"], state["message"] = True, "step below xtol"
+                elif np.max(np.abs(g_new)) < gtol:
+                    state["converged"], state["message"] = True, "gradient below gtol"
+            else:
+                state["lam"] = lam * nu
+                state["nu"] = nu * 2.0
+                if state["lam"] > 1e16:
+                    state["converged"] = True
+                    state["message"] = "damping diverged (no descent step)"
+        state["iteration"] += 1
         state["u"] = [float(x) for x in u]
         state["loss"] = loss
         if broyden:
@@ -407,6 +407,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         state["history"].append({"iteration": state["iteration"], "loss": loss,
                                  "accepted": accepted, "lam": state["lam"],
                                  **({"refusals": refusals} if refusals else {}),
+                                 **({"unusable_soil": unusable[0]} if unusable else {}),
                                  **({"unstable": unstable} if unstable else {})})
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})

@@ -54,7 +54,6 @@ __all__ = [
     "deviator_update",
     "hugoniot_limit_density",
     "check_density",
-    "check_density_if_concrete",
     "check_params",
     "params_problems",
     "bezier_control_points",
@@ -466,10 +465,6 @@ def check_density(rho, params: AbstractSoil) -> None:
     (for the sand the Hugoniot's safe strain); nothing for traced values
     (:meth:`AbstractSoil.check_density`)."""
     params.check_density(rho)
-
-
-#: the same check, by the name it had when only traced values were skipped
-check_density_if_concrete = check_density
 
 
 # ----------------------------------------------------------------------------------------------

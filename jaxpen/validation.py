@@ -271,7 +271,7 @@ def config_problems(config, velocity=None) -> list[str]:
         except NotImplementedError:
             problems.append(f"pressure_bins needs a nose with an arc length; "
                             f"{type(config.nose).__name__} has none: set Outputs(pressure_bins=0)")
-    bad = [t for t in config.outputs.snapshot_times if not 0 <= t <= config.duration * (1 + 1e-9)]
+    bad = [t for t in times if not 0 <= t <= config.duration * (1 + 1e-9)]
     if bad:
         problems.append(f"snapshot_times {bad} lie outside [0, duration = {config.duration:g} s]; "
                         "request times within the run or lengthen the duration")

@@ -69,11 +69,6 @@ def test_vmap_over_params():
     np.testing.assert_allclose(batch[0], single, rtol=1e-10, atol=1e-6)
 
 
-def _mean_force(params, friction=0.0):
-    res = jaxpen.simulate(TINY, params, 276.0, friction)
-    return jnp.mean(res.force[2:])
-
-
 def test_jvp_and_grad_match_finite_differences():
     """Forward mode (jacfwd = batched jvp) of the mean force, the mean contact pressure and the
     mean snapshot density of a cone with wall friction against central differences (the force
