@@ -54,7 +54,9 @@ __all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "make_model", "M
 
 
 class Model(abc.ABC):
-    """A forward model.  Subclasses define :meth:`unsupported` and :meth:`_group_predictor`."""
+    """A forward model.  Subclasses define :meth:`unsupported` and either
+    :meth:`_group_predictor` (rows grouped by configuration, the default :meth:`predictor`) or
+    :meth:`predictor` itself."""
 
     name: str = "model"
     #: whether evaluating on a fine velocity grid (for plots) is cheap
@@ -79,11 +81,12 @@ class Model(abc.ABC):
     def unsupported(self, m: Measurement) -> str | None:
         """``None`` if the model predicts ``m``, else why not (one line)."""
 
-    @abc.abstractmethod
     def _group_predictor(self, config, quantities, velocities, key=None) -> Callable:
         """``params -> values`` for rows sharing ``config = (nose, half_angle_deg, radius)``,
         with per-row ``quantities`` (tuple of str) and ``velocities`` (m/s, numpy), compiled
         for the static ``key`` of :meth:`static_key`."""
+        raise NotImplementedError(f"{type(self).__name__} defines neither _group_predictor "
+                                  "nor predictor")
 
     def static_key(self, tests: TestSet, params: AbstractSoil):
         """What of the compiled model depends on the (concrete) constants, hashable: ``None``
@@ -100,11 +103,7 @@ class Model(abc.ABC):
         Raises:
             ValueError: some row is not supported (drop them first with :meth:`supported`).
         """
-        bad = [(m.line, m.label(), self.unsupported(m)) for m in tests
-               if self.unsupported(m) is not None]
-        if bad:
-            raise ValueError(f"model '{self.name}' cannot predict {len(bad)} row(s), e.g. line "
-                             f"{bad[0][0]} ({bad[0][1]}): {bad[0][2]}")
+        self._refuse_unsupported(tests)
         groups: dict = {}
         for i, m in enumerate(tests):
             groups.setdefault(m.configuration, []).append(i)
@@ -125,6 +124,13 @@ class Model(abc.ABC):
             return out
 
         return predict
+
+    def _refuse_unsupported(self, tests: TestSet) -> None:
+        bad = [(m.line, m.label(), self.unsupported(m)) for m in tests
+               if self.unsupported(m) is not None]
+        if bad:
+            raise ValueError(f"model '{self.name}' cannot predict {len(bad)} row(s), e.g. line "
+                             f"{bad[0][0]} ({bad[0][1]}): {bad[0][2]}")
 
     def supported(self, tests: TestSet) -> np.ndarray:
         """Boolean mask of the rows this model can predict."""
@@ -163,25 +169,63 @@ class AnalyticModel(Model):
                     "force instead")
         return None
 
-    def _group_predictor(self, config, quantities, velocities, key=None):
-        nose, half_angle, radius = config
-        v = jnp.asarray(velocities)
-        q = np.asarray(quantities)
-        is_peak, is_qs = q == "peak_force", q == "quasi_steady_force"
-        method = self.cone_method
+    def predictor(self, tests: TestSet, key=None) -> Callable[[AbstractSoil], jax.Array]:
+        self._refuse_unsupported(tests)
+        return _closed_forms(tests, self.cone_method)
 
-        def fn(params):
-            if nose == "cone":
-                cx = analytic.cone_drag_coefficient(v, half_angle, params, method=method)
-                force = cx * _dynamic_pressure_area(v, radius, params)
-                return jnp.where(is_peak | is_qs, force, cx)
-            qs = analytic.quasi_steady_force(v, nose, params, radius=radius)
-            if nose == "flat" and is_peak.any():
-                peak = analytic.piston_shock(v, params).stress * jnp.pi * radius**2
-                return jnp.where(is_peak, peak, qs)
-            return qs
 
-        return fn
+def _closed_forms(tests: TestSet, cone_method: str) -> Callable[[AbstractSoil], jax.Array]:
+    """``predict(params)`` for rows the closed forms give (flat peaks, flat and hemisphere
+    quasi-steady forces, cone forces and drag coefficients).
+
+    Every row that needs a shock (a flat peak at ``U = V``, a cone by the refined method at
+    ``U = V sin β``) shares one vmapped :func:`~jaxpen.analytic.piston_shock`, and the seed
+    method's cones one :func:`~jaxpen.analytic.loading_density`: each root solve in a trace is
+    compiled on its own, with its implicit-function adjoint, so one solve per nose would compile
+    one copy per nose.  Compilation dominates a surrogate fit (measured on the bundled
+    twin_analytic.csv, four noses, ``jacfwd`` over four constants: 15.8 s to compile with a
+    solve per nose, 9.4 s with one).
+    """
+    rows = tests.rows
+    n = len(rows)
+    nose = np.array([m.nose for m in rows])
+    quantity = np.array([m.quantity for m in rows])
+    v = np.array([m.velocity for m in rows], dtype=float)
+    radius = np.array([m.radius for m in rows], dtype=float)
+    beta = np.deg2rad(np.array([m.half_angle_deg for m in rows], dtype=float))
+    cone = np.flatnonzero(nose == "cone")
+    flat_peak = np.flatnonzero((nose == "flat") & (quantity == "peak_force"))
+    quasi_steady = {kind: np.flatnonzero((nose == kind) & (quantity == "quasi_steady_force"))
+                    for kind in ("flat", "hemisphere")}
+    refined = cone_method == "refined"
+    if cone_method not in ("seed", "refined"):
+        raise ValueError(f'cone_method must be "seed" or "refined" (got "{cone_method}")')
+    # the shock rows: flat peaks first, then (refined) the cones
+    shock_speed = np.concatenate([v[flat_peak], v[cone] * np.sin(beta[cone]) if refined else []])
+    cone_force = np.isin(quantity[cone], ("peak_force", "quasi_steady_force"))
+
+    def predict(params: AbstractSoil) -> jax.Array:
+        out = jnp.zeros(n, dtype=jnp.result_type(float))
+        for kind, idx in quasi_steady.items():
+            if idx.size:
+                out = out.at[idx].set(analytic.quasi_steady_force(v[idx], kind, params,
+                                                                  radius=radius[idx]))
+        if shock_speed.size:
+            shock = analytic.piston_shock(jnp.asarray(shock_speed), params)
+            out = out.at[flat_peak].set(shock.stress[:flat_peak.size] * jnp.pi
+                                        * radius[flat_peak] ** 2)
+        if cone.size:
+            if refined:
+                density = shock.density[flat_peak.size:]
+            else:  # the paper's (3.3) shock pressure on the loading curve
+                density = analytic.loading_density(
+                    params.rho0 * np.tan(beta[cone]) ** 2 * v[cone] ** 2, params)
+            cx = analytic.cone_coefficient_from_density(density, np.rad2deg(beta[cone]), params)
+            force = cx * _dynamic_pressure_area(v[cone], radius[cone], params)
+            out = out.at[cone].set(jnp.where(cone_force, force, cx))
+        return out
+
+    return predict
 
 
 class PistonModel(Model):
@@ -194,10 +238,9 @@ class PistonModel(Model):
             return None
         return "the piston model predicts flat-nose peak forces only; use --model analytic or mpm"
 
-    def _group_predictor(self, config, quantities, velocities, key=None):
-        _, _, radius = config
-        v = jnp.asarray(velocities)
-        return lambda params: analytic.piston_shock(v, params).stress * jnp.pi * radius**2
+    def predictor(self, tests: TestSet, key=None) -> Callable[[AbstractSoil], jax.Array]:
+        self._refuse_unsupported(tests)
+        return _closed_forms(tests, "refined")  # flat peaks only: one shock solve for all
 
 
 class MPMModel(Model):

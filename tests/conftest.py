@@ -1,13 +1,17 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# The suite is compile-bound (reverse mode through a 30-step run: ~15 s to compile, 0.07 s to
-# run), so it compiles with LLVM's cheapest optimisation level: 17 % less suite time, measured
-# side by side.  Results are the same (no fast-math either way); performance is measured in
-# benchmarks/ at XLA's default level.  Set before JAX starts; subprocesses inherit it.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=0").strip()
+# The suite is compile-bound (reverse mode through a 30-step run: ~15 s to compile, 0.25 s to
+# run), so it compiles cheaply: LLVM's lowest optimisation level (17 % less suite time,
+# measured side by side) and XLA's older elemental emitters for CPU fusions instead of its
+# MLIR fusion emitters (the MPM gradient test's programs compile in 1.0 / 3.9 / 7.5 s instead of
+# 2.0 / 5.3 / 13.7 s for forward / jacfwd / grad, and run no slower at this level).  Results
+# agree to round-off (1e-14; no fast-math either way).  Performance is measured in benchmarks/
+# with XLA's defaults, where the MPM forward is 1.2-1.4x faster with the fusion emitters.  Set
+# before JAX starts; subprocesses inherit them.
+for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import jax  # noqa: E402
 

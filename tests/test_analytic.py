@@ -167,7 +167,7 @@ def test_piston_shock_gradients():
     fd = _fd_columns(state, theta0)  # (3 outputs, 7 inputs)
     scale = np.abs(np.asarray(state(theta0)))[:, None] / np.abs(np.asarray(theta0))[None, :]
     # reverse mode: every component of the stress gradient
-    grad = np.asarray(jax.grad(lambda th: state(th)[1])(theta0))
+    grad = np.asarray(jax.jit(jax.grad(lambda th: state(th)[1]))(theta0))  # one program
     _assert_close(grad, fd[1], rtol=1e-6, atol=1e-9 * scale[1])
     # forward mode: one jvp along a direction that moves every input by a different relative
     # amount (all three outputs), against the finite-difference directional derivative.  One
@@ -279,7 +279,7 @@ def test_cone_drag_coefficient_gradients_and_vmap(method):
                                               method=method)
 
 
-    grad = np.asarray(jax.grad(f)(theta0))
+    grad = np.asarray(jax.jit(jax.grad(f))(theta0))
     fd = _fd_columns(f, theta0)
     _assert_close(grad, fd, rtol=1e-6, atol=1e-9 * abs(float(f(theta0)))
                   / np.abs(np.asarray(theta0)))

@@ -91,29 +91,25 @@ def piston_twin():
                                      float(0.04 * a), "synthetic") for m, a in zip(rows, y)))
 
 
-@pytest.mark.parametrize("model,names", [
-    ("toy", calibrate.DEFAULT_FREE),
-    ("piston", ("A", "B")),
-    ("piston", ("M", "n", "G", "alpha"))])
-def test_fit_jacobian_equals_central_differences(model, names):
-    """The jacfwd Jacobian the fit uses (in the transformed space u) against central
-    differences of the same jitted residual function, all six constants free."""
-    # (the piston case uses the data of the identifiability test below: one compilation)
-    tests = toy_tests() if model == "toy" else piston_twin()
-    m = ToyModel() if model == "toy" else calibrate.make_model("piston")
+def _assert_jacobian_is_central_differences(tests, model, names):
+    """The jacfwd Jacobian the fit uses (in the transformed space u, all six constants free)
+    against central differences of the residuals of the same compiled program, for ``names``."""
     space = ParameterSpace(calibrate.DEFAULT_FREE)
-    _, _, res, jac = _compiled(tests, m, space)
+    _, _, _, jac = _compiled(tests, model, space)
     u = jnp.asarray(space.to_unconstrained(START))
-    _, J = jac(u)
-    J = np.asarray(J)
+    J = np.asarray(jac(u)[1])
     h = 1e-5
     for i, name in enumerate(space.free):
         if name not in names:
             continue
         e = jnp.zeros_like(u).at[i].set(h)
-        fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
+        fd = (np.asarray(jac(u + e)[0]) - np.asarray(jac(u - e)[0])) / (2 * h)
         scale = np.max(np.abs(J[:, i])) + 1e-300
         assert np.max(np.abs(J[:, i] - fd)) / scale < 2e-5, name
+
+
+def test_fit_jacobian_equals_central_differences():
+    _assert_jacobian_is_central_differences(toy_tests(), ToyModel(), calibrate.DEFAULT_FREE)
 
 
 def test_steps_out_of_the_usable_soils_are_refused_without_an_iteration():
@@ -181,6 +177,9 @@ def test_piston_twin_identifies_A_B_n_only():
     alpha are not (sensitivities ≲ 0.05 of the data's stated 4 % uncertainty)."""
     tests = piston_twin()
     model = calibrate.make_model("piston")
+    # the Jacobian of the piston model over all six constants: one compilation for this check
+    # and the six-constant fit below
+    _assert_jacobian_is_central_differences(tests, model, calibrate.DEFAULT_FREE)
     r = calibrate.fit(tests, model, free=("A", "B", "n"), start=START, progress=False,
                       max_iter=50)
     for k in ("A", "B", "n"):

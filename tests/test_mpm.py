@@ -94,7 +94,9 @@ def test_jvp_and_grad_match_finite_differences():
     # reverse mode of one weighted sum in which each output weighs alike: an error in any
     # output's adjoint shows against forward mode
     weights = 1.0 / np.abs(fwd).max(axis=1)
-    grad = jax.grad(lambda x: jnp.dot(jnp.asarray(weights), of_x(x)))
+    # jitted: one program for the forward and the adjoint sweep (unjitted, JAX compiles the
+    # two halves apart, which costs more)
+    grad = jax.jit(jax.grad(lambda x: jnp.dot(jnp.asarray(weights), of_x(x))))
     rev = np.asarray(grad(x0))
     assert np.all(np.isfinite(fwd)) and np.all(np.isfinite(rev))
     np.testing.assert_allclose(rev, weights @ fwd, rtol=1e-6, atol=1e-9)
@@ -126,18 +128,6 @@ def test_free_flight_work_equals_kinetic_energy_loss():
     np.testing.assert_allclose(work, loss, rtol=1e-9)  # exact for symplectic Euler
     # depth is the integral of the velocity
     assert np.all(np.diff(np.asarray(res.depth)) > 0)
-
-
-@pytest.mark.parametrize("nose", [jaxpen.FlatNose(0.005), jaxpen.Hemisphere(0.005),
-                                  jaxpen.Cone(0.005, 30.0)], ids=lambda n: type(n).__name__)
-def test_noses_run_stably(nose):
-    cfg = jaxpen.SimConfig(nose=nose, cells_per_radius=3, container_radius=0.015,
-                           soil_depth=0.03, headroom=0.01, duration=30e-6, output_interval=2e-6)
-    res = jaxpen.simulate(cfg, PARAMS, 276.0, 0.2).check()
-    assert not bool(res.unstable.any())
-    assert float(res.max_cfl.max()) < 1.0
-    f = np.asarray(res.force)
-    assert np.all(np.isfinite(f)) and f[-5:].mean() > 0
 
 
 def test_bad_inputs_raise_before_running():

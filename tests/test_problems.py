@@ -27,9 +27,13 @@ def test_presets_build_and_override():
 
 
 @pytest.mark.parametrize("nose", ["flat", "hemisphere", "cone"])
-def test_presets_run_coarse(nose):
+def test_presets_run_stably_with_wall_friction(nose):
     cfg = problems.inverse_experiment(nose, **COARSE)
-    r = jaxpen.simulate(cfg, velocity=276.0).check()
+    r = jaxpen.simulate(cfg, velocity=276.0, friction=0.2).check()
+    assert not bool(r.unstable.any())
+    assert float(r.max_cfl.max()) < 1.0
+    f = np.asarray(r.force)
+    assert np.all(np.isfinite(f)) and f[-5:].mean() > 0
     assert float(signals.peak_force(r)) > 0
 
 

@@ -133,7 +133,7 @@ def test_exact_shock_with_strength_and_its_gradients():
         return analytic.piston_shock(276.0, soil).stress
 
     x0 = jnp.array([float(T.friction), 1.0])
-    g = jax.grad(sigma)(x0)
+    g = jax.jit(jax.grad(sigma))(x0)
     for i, h in enumerate((1e-5, 1e-6)):
         e = jnp.zeros(2).at[i].set(h)
         fd = (sigma(x0 + e) - sigma(x0 - e)) / (2 * h)
