@@ -180,11 +180,11 @@ def _closed_forms(tests: TestSet, cone_method: str) -> Callable[[AbstractSoil], 
 
     Every row that needs a shock (a flat peak at ``U = V``, a cone by the refined method at
     ``U = V sin β``) shares one vmapped :func:`~jaxpen.analytic.piston_shock`, and the seed
-    method's cones one :func:`~jaxpen.analytic.loading_density`: each root solve in a trace is
-    compiled on its own, with its implicit-function adjoint, so one solve per nose would compile
-    one copy per nose.  Compilation dominates a surrogate fit (measured on the bundled
-    twin_analytic.csv, four noses, ``jacfwd`` over four constants: 15.8 s to compile with a
-    solve per nose, 9.4 s with one).
+    method's cones one :func:`~jaxpen.analytic.cone_drag_coefficient`: each root solve in a
+    trace is compiled on its own, with its implicit-function adjoint, so one solve per nose
+    would compile one copy per nose.  Compilation dominates a surrogate fit (measured on the
+    bundled twin_analytic.csv, four noses, ``jacfwd`` over four constants: 15.8 s to compile
+    with a solve per nose, 9.4 s with one).
     """
     rows = tests.rows
     n = len(rows)
@@ -192,16 +192,16 @@ def _closed_forms(tests: TestSet, cone_method: str) -> Callable[[AbstractSoil], 
     quantity = np.array([m.quantity for m in rows])
     v = np.array([m.velocity for m in rows], dtype=float)
     radius = np.array([m.radius for m in rows], dtype=float)
-    beta = np.deg2rad(np.array([m.half_angle_deg for m in rows], dtype=float))
+    half_angle = np.array([m.half_angle_deg for m in rows], dtype=float)
     cone = np.flatnonzero(nose == "cone")
     flat_peak = np.flatnonzero((nose == "flat") & (quantity == "peak_force"))
     quasi_steady = {kind: np.flatnonzero((nose == kind) & (quantity == "quasi_steady_force"))
                     for kind in ("flat", "hemisphere")}
-    refined = cone_method == "refined"
-    if cone_method not in ("seed", "refined"):
-        raise ValueError(f'cone_method must be "seed" or "refined" (got "{cone_method}")')
+    refined = cone_method == "refined"  # any other method: cone_drag_coefficient's own
     # the shock rows: flat peaks first, then (refined) the cones
-    shock_speed = np.concatenate([v[flat_peak], v[cone] * np.sin(beta[cone]) if refined else []])
+    shock_speed = np.concatenate(
+        [v[flat_peak],
+         np.asarray(analytic.cone_piston_speed(v[cone], half_angle[cone])) if refined else []])
     cone_force = np.isin(quantity[cone], ("peak_force", "quasi_steady_force"))
 
     def predict(params: AbstractSoil) -> jax.Array:
@@ -215,12 +215,10 @@ def _closed_forms(tests: TestSet, cone_method: str) -> Callable[[AbstractSoil], 
             out = out.at[flat_peak].set(shock.stress[:flat_peak.size] * jnp.pi
                                         * radius[flat_peak] ** 2)
         if cone.size:
-            if refined:
-                density = shock.density[flat_peak.size:]
-            else:  # the paper's (3.3) shock pressure on the loading curve
-                density = analytic.loading_density(
-                    params.rho0 * np.tan(beta[cone]) ** 2 * v[cone] ** 2, params)
-            cx = analytic.cone_coefficient_from_density(density, np.rad2deg(beta[cone]), params)
+            cx = (analytic.cone_coefficient_from_density(shock.density[flat_peak.size:],
+                                                         half_angle[cone], params)
+                  if refined else analytic.cone_drag_coefficient(
+                      v[cone], half_angle[cone], params, method=cone_method))
             force = cx * _dynamic_pressure_area(v[cone], radius[cone], params)
             out = out.at[cone].set(jnp.where(cone_force, force, cx))
         return out

@@ -42,6 +42,7 @@ __all__ = [
     "quasi_steady_force",
     "cone_drag_coefficient",
     "cone_coefficient_from_density",
+    "cone_piston_speed",
 ]
 
 #: Number of grid intervals in ``ln(rho/rho0)`` used to locate the minimiser of the deviator's
@@ -444,6 +445,13 @@ def cone_coefficient_from_density(density: ArrayLike, half_angle_deg: ArrayLike,
     return 2.0 * jnp.sin(beta) ** 2 / b * bracket
 
 
+def cone_piston_speed(velocity: ArrayLike, half_angle_deg: ArrayLike) -> Array:
+    """Piston speed ``U = V sin β`` (m/s) of the refined cone method: the component of the
+    penetration speed ``V`` (m/s) normal to the cone's surface, half-angle ``β`` in degrees
+    (the paper prints ``V sin²β`` but squares ``V sin β``)."""
+    return jnp.asarray(velocity) * jnp.sin(jnp.deg2rad(jnp.asarray(half_angle_deg)))
+
+
 def cone_drag_coefficient(velocity: ArrayLike, half_angle_deg: ArrayLike, params: SandParams,
                           method: str = "seed", friction_angle_deg: float = 30.0) -> Array:
     """Drag coefficient ``Cx`` of a cone of half-angle ``β`` penetrating at ``V`` (docs/design.md).
@@ -481,7 +489,7 @@ def cone_drag_coefficient(velocity: ArrayLike, half_angle_deg: ArrayLike, params
     if method == "seed":
         rho = loading_density(params.rho0 * jnp.tan(beta) ** 2 * v**2, params)
     elif method == "refined":
-        rho = piston_shock(v * jnp.sin(beta), params).density
+        rho = piston_shock(cone_piston_speed(v, beta_deg), params).density
     else:
         raise ValueError(f'method must be "seed" or "refined" (got "{method}")')
     return cone_coefficient_from_density(rho, beta_deg, params, friction_angle_deg)
