@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     from .fit import fit
     from .state import StateMismatch
     from .model import MODELS, make_model
-    from .report import summary_table, write_report
+    from .report import discretisation_notes, summary_table, write_report
 
     problems = _option_problems(args)
     base = SandParams()
@@ -287,6 +287,8 @@ def main(argv=None) -> int:
     if staged is not None and staged.discretisation is None:
         print("(one MPM resolution: give two, e.g. --resolution 4,6, for the discretisation "
               "uncertainty)")
+    for line in discretisation_notes(staged):
+        print(line)
     print(f"{result.message}; loss {result.loss:.4g} after {result.iterations} iterations; "
           f"results in {os.path.join(args.out, 'result.json')}")
     for d in result.undetermined:

@@ -64,7 +64,7 @@ def soil_summary(params: SandParams) -> None:
 def mpm_demo(a) -> int:
     """The MPM calibration (the default ``make demo``)."""
     import calibrate
-    from calibrate.report import summary_table, write_report
+    from calibrate.report import discretisation_notes, summary_table, write_report
 
     t0 = time.perf_counter()
     true_params = SandParams()
@@ -108,9 +108,9 @@ def mpm_demo(a) -> int:
     print()
     print(summary_table(final, start=start, true=true, discretisation=staged.discretisation))
     print("\nstat. err: the linearised standard error of the last stage (the data's noise); "
-          "discr. err: the shift of the\nfitted value between the last two resolutions "
-          f"({' and '.join(str(c) for c in a.resolutions)} cells/R), the model's own error; "
-          "comb.: both in quadrature")
+          "comb.: stat. and discr. err in quadrature")
+    for line in discretisation_notes(staged):
+        print(line)
     inside = [n for n in MPM_FREE if staged.combined.get(n)
               and abs(final.params[n] - true[n]) <= staged.combined[n]]
     print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "

@@ -321,6 +321,10 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     if broyden:
         trial = ev.residuals
         state["r"], state["J"] = r.tolist(), J.tolist()
+    # the residuals at the start: a chain of fits compares them with the previous stage's at
+    # the same constants (how much the resolution moves the predictions, calibrate.stages)
+    if saved is None:
+        state["r_start"] = [float(v) for v in r]
     if not np.all(np.isfinite(r)):
         raise ValueError("at the starting constants these tests go unstable (NaN or CFL > 1): "
                          + "; ".join(ev.unstable_rows(r)) + ". Start from other constants, or "
@@ -409,10 +413,18 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                                  **({"refusals": refusals} if refusals else {}),
                                  **({"unusable_soil": unusable[0]} if unusable else {}),
                                  **({"unstable": unstable} if unstable else {})})
+        if state["converged"] and refusals and not unusable:
+            # converged with its last steps cut short by the edge: say so, it is not an
+            # interior optimum
+            state["message"] += f", on the edge of the usable soils ({why})"
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:
         state["message"] = f"stopped at max_iter = {max_iter}"
+        last = state["history"][-1] if state["history"] else {}
+        if last.get("refusals"):
+            state["message"] += (", on the edge of the usable soils (its last trial steps were "
+                                 "refused: not a usable soil)")
     _save(state_path, state, None)
     return state
 

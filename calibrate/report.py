@@ -56,6 +56,43 @@ def summary_table(result: FitResult, start: dict | None = None, true: dict | Non
     return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+def discretisation_notes(staged) -> list[str]:
+    """Plain-text lines on the discretisation uncertainty of a :class:`calibrate.StagedFit`:
+    the two shifts it is the larger of, how far the finer resolution moves the predictions,
+    and a warning where the resolution, not the data, limits the constants or where the last
+    fit stopped on the edge of the usable soils (empty for a single-resolution chain)."""
+    if staged is None or staged.discretisation is None:
+        return []
+    from .stages import _finest_pair
+    free = list(staged.final.free)
+    check = staged.resolution_check
+    lines = []
+    lin = check["linearised_shift"] if check else {}
+    n1, n2 = (st["model"].get("resolution") for st in _finest_pair(staged.stages))
+    lines.append(f"discr. err: the model's own error, from {n1} and {n2} cells/R: the larger of "
+                 "the shift of the fitted values ("
+                 + ", ".join(f"{n} {_fmt(staged.shift.get(n), 2)}" for n in free)
+                 + ") and the linearised shift where both resolutions ran ("
+                 + (", ".join(f"{n} {_fmt(lin.get(n), 2)}" for n in free) if lin else "n/a")
+                 + ")")
+    if check:
+        change = np.abs(np.asarray(check["prediction_change"], dtype=float))
+        lines.append(f"from {n1} to {n2} cells/R the predictions at the same constants move by "
+                     f"{change.min():.1f} to {change.max():.1f} data uncertainties (median "
+                     f"{np.median(change):.1f})")
+        if change.max() > 1.0:
+            worst = check["rows"][int(np.argmax(change))] if check["rows"] else "one row"
+            lines.append(f"warning: the resolution moves the predictions by more than the data's "
+                         f"uncertainty (most: {worst}); the discretisation error of the model, "
+                         "not the data, limits these constants, and a shift measured between "
+                         "two such resolutions is itself uncertain: use finer ones")
+    if "edge of the usable soils" in staged.final.message:
+        lines.append("warning: the last fit stopped on the edge of the usable soils: no usable "
+                     "soil brings this model's forces to the data at this resolution, so the "
+                     "fitted constants are held there, not determined by the data")
+    return lines
+
+
 def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None) -> str:
     md = ["# Calibration summary", ""]
     sources = sorted({m.source for m in tests})
@@ -79,7 +116,9 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None
     if staged is not None:
         md += ["## Stages (multi-fidelity)", "", "Each stage starts from the previous answer. "
                "The discretisation uncertainty is the shift of each constant between the two "
-               "finest resolutions (last two MPM stages).", "",
+               "finest resolutions (last two MPM stages), measured from the two fitted values "
+               "and linearised where both resolutions ran; the larger of the two.", ""]
+        md += [f"- {line}" for line in discretisation_notes(staged)] + ["",
                "| stage | iterations | time (s) | reduced χ² | " + " | ".join(result.free) + " |",
                "|---" * (4 + len(result.free)) + "|"]
         for st in staged.stages:

@@ -21,6 +21,15 @@ Against data made by the solver itself at ``N_data`` (a twin experiment), the er
 combined in quadrature; :attr:`StagedFit.extrapolated` gives the first-order Richardson value
 of the constants, ``x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)``, for comparison.
 
+The shift of two fitted values is only as good as the two fits: one stopped by its iteration
+budget, or held on the edge of the usable soils (a coarse model whose forces are too high for
+any usable sand to match the data), understates it.  So the chain also measures, at no extra
+cost, what the finer resolution changes at one point: the constants where the coarser stage
+ended and the finer one started were run by both models (:func:`resolution_check`).  From
+there it gives how many data uncertainties the resolution moves each prediction, and the
+linearised shift of the constants (one Gauss–Newton step).  The discretisation uncertainty is
+the larger of the two shifts.
+
 Every stage saves its state in its own folder ``<state_dir>/stage<k>-<model>`` after every
 iteration, and ``<state_dir>/stages.json`` records the finished stages: ``resume=True`` skips
 those and continues the interrupted one where it stopped.
@@ -34,6 +43,9 @@ import math
 import os
 import time
 from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
 
 from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
@@ -73,11 +85,21 @@ class StagedFit:
 
     Attributes:
         stages: per stage ``{"name", "model", "params", "stderr", "iterations", "message",
-            "elapsed_s", "chi2_reduced"}`` in order.
+            "elapsed_s", "chi2_reduced", "jacobian", "jacobian_u", "start", "residuals",
+            "residuals_start", "rows"}`` in order (``residuals``: normalised, at the answer;
+            ``residuals_start``: at ``start``; ``rows``: the labels of the rows fitted).
         final: the :class:`FitResult` of the last stage.
-        discretisation: ``{name: |x_last - x_previous|}`` between the last two stages that use
+        discretisation: the discretisation uncertainty ``{name: value}``: the larger of the
+            measured shift (:attr:`shift`) and the linearised one
+            (``resolution_check["linearised_shift"]``), two estimates of the same quantity that
+            agree for converged fits away from the edge of the usable soils, so that the
+            larger is the one a stopped or edge-held fit does not hide (``None`` with only
+            one resolution).
+        shift: ``{name: |x_last - x_previous|}`` between the last two stages that use
             the same model at different resolutions (``None`` with only one such stage).
         combined: ``{name: sqrt(stderr² + discretisation²)}``.
+        resolution_check: :func:`resolution_check` of the chain (how far the finer resolution
+            moves every prediction, and the linearised shift), or ``None``.
         extrapolated: ``{name: x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)}``, the first-order
             Richardson value of each constant from the same two stages (``None`` without them,
             or when the models carry no ``resolution``).
@@ -89,6 +111,8 @@ class StagedFit:
     combined: dict
     elapsed_s: float
     extrapolated: dict | None = None
+    shift: dict | None = None
+    resolution_check: dict | None = None
 
     @property
     def params(self) -> dict:
@@ -99,18 +123,22 @@ class StagedFit:
         out = self.final.to_json(tests, start=start, true=true)
         out["stages"] = self.stages
         out["discretisation_uncertainty"] = self.discretisation
+        out["discretisation_shift"] = self.shift
+        out["resolution_check"] = self.resolution_check
         out["combined_uncertainty"] = self.combined
         out["richardson_extrapolated"] = self.extrapolated
         out["elapsed_total_s"] = self.elapsed_s
         return out
 
 
-def _summary(stage: Stage, result: FitResult) -> dict:
+def _summary(stage: Stage, result: FitResult, rows) -> dict:
     return {"name": stage.name, "model": result.model, "params": result.params,
             "stderr": result.stderr, "iterations": result.iterations,
             "message": result.message, "elapsed_s": result.elapsed_s,
             "chi2_reduced": result.chi2_reduced, "jacobian": result.jacobian_kind,
-            "jacobian_u": result.jacobian_u}
+            "jacobian_u": result.jacobian_u, "start": result.start,
+            "residuals": result.residuals, "residuals_start": result.residuals_start,
+            "rows": [m.label() for m in rows]}
 
 
 def _fingerprint(tests, stages, free, base):
@@ -134,14 +162,21 @@ def _load_record(path, fingerprint) -> list:
     return record["done"]
 
 
+def _finest_pair_index(stages: list):
+    """Indices of the last two stages with the same model name (the two finest resolutions),
+    or None."""
+    kept = [k for k, s in enumerate(stages) if not s.get("skipped")]
+    last = kept[-1]
+    kind = stages[last]["model"].get("name")
+    same = [k for k in kept[:-1] if stages[k]["model"].get("name") == kind
+            and stages[k]["model"] != stages[last]["model"]]
+    return (same[-1], last) if same else None
+
+
 def _finest_pair(stages: list):
     """The last two stages with the same model name (the two finest resolutions), or None."""
-    stages = [s for s in stages if not s.get("skipped")]
-    last = stages[-1]
-    kind = last["model"].get("name")
-    same = [s for s in stages[:-1] if s["model"].get("name") == kind
-            and s["model"] != last["model"]]
-    return (same[-1], last) if same else None
+    pair = _finest_pair_index(stages)
+    return None if pair is None else (stages[pair[0]], stages[pair[1]])
 
 
 def discretisation_shift(stages: list) -> dict | None:
@@ -165,6 +200,56 @@ def richardson_constants(stages: list) -> dict | None:
         return None
     return {n: float(last["params"][n]) + (float(last["params"][n]) - float(prev["params"][n]))
             * n1 / (n2 - n1) for n in last["params"]}
+
+
+def resolution_check(stages: list, base: AbstractSoil, bounds: dict | None = None) -> dict | None:
+    """What the finer of the two finest resolutions changes, at the constants where the coarser
+    stage ended and the finer one started (both models were run there, so this costs nothing).
+
+    Returns ``None`` without such a pair (or when the finer stage did not start where the
+    coarser one ended), else::
+
+        {"resolutions": (N1, N2),
+         "rows": [label, ...],
+         "prediction_change": [(model_N2 - model_N1) / uncertainty, ...],
+         "linearised_shift": {name: |dx|}}
+
+    ``prediction_change`` says by how many data uncertainties the resolution moves each
+    prediction; beyond about one, the discretisation error of the model, not the noise of the
+    data, limits what the fit can say.  ``linearised_shift`` is the shift of the fitted
+    constants from ``N1`` to ``N2`` by one Gauss–Newton step with the coarser stage's Jacobian
+    ``J`` (in ``u``): ``du = -J⁺ (r_N2 - r_N1)``, the residuals of both models at the same
+    constants.  It estimates the same quantity as the shift of the two fitted values, but
+    needs neither fit to converge or to stay clear of the edge of the usable soils: a model
+    that cannot reach the data with any usable soil stops on that edge, and the shift of its
+    fitted values then understates what the resolution changes.
+    """
+    from .space import ParameterSpace
+
+    pair = _finest_pair_index(stages)
+    if pair is None:
+        return None
+    prev, last = stages[pair[0]], stages[pair[1]]
+    r1, r2 = prev.get("residuals"), last.get("residuals_start")
+    J, start = prev.get("jacobian_u"), last.get("start") or {}
+    if r1 is None or r2 is None or J is None or len(r1) != len(r2):
+        return None
+    x_prev = {n: float(v) for n, v in prev["params"].items()}
+    if any(not math.isclose(float(start.get(n, math.nan)), v, rel_tol=1e-9, abs_tol=1e-300)
+           for n, v in x_prev.items()):
+        return None  # the finer stage started elsewhere (a constant moved off its bound)
+    r1, r2 = np.asarray(r1, dtype=float), np.asarray(r2, dtype=float)
+    if not (np.all(np.isfinite(r1)) and np.all(np.isfinite(r2))):
+        return None
+    space = ParameterSpace(tuple(x_prev), base, bounds)
+    u = space.to_unconstrained(x_prev)
+    du = -np.linalg.lstsq(np.asarray(J, dtype=float), r2 - r1, rcond=None)[0]
+    x1 = space.to_physical(jnp.asarray(u + du))
+    # r = (value - model) / uncertainty: r_N1 - r_N2 = (model_N2 - model_N1) / uncertainty
+    return {"resolutions": (prev["model"].get("resolution"), last["model"].get("resolution")),
+            "rows": list(last.get("rows") or []),
+            "prediction_change": [float(c) for c in r1 - r2],
+            "linearised_shift": {n: abs(float(x1[n]) - x_prev[n]) for n in x_prev}}
 
 
 #: a constant handed to the next stage starts at least this fraction of its range inside its
@@ -266,7 +351,7 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                      progress=progress, jacobian=stage.jacobian,
                      initial_jacobian=previous_J if stage.jacobian == "broyden" else None,
                      **fit_kwargs)
-        summaries.append(_summary(stage, result))
+        summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
         final = result
         if record_path:
@@ -279,7 +364,12 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian, **fit_kwargs)
-    disc = discretisation_shift(summaries)
+    shift = discretisation_shift(summaries)
+    check = resolution_check(summaries, base, fit_kwargs.get("bounds"))
+    disc = None
+    if shift is not None:
+        lin = check["linearised_shift"] if check else {}
+        disc = {n: max(d, lin.get(n, 0.0)) for n, d in shift.items()}
     combined = {}
     for n in final.params:
         s = final.stderr.get(n)
@@ -287,4 +377,5 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         combined[n] = None if s is None else math.hypot(s, d or 0.0)
     return StagedFit(stages=summaries, final=final, discretisation=disc, combined=combined,
                      elapsed_s=time.perf_counter() - t0,
-                     extrapolated=richardson_constants(summaries))
+                     extrapolated=richardson_constants(summaries), shift=shift,
+                     resolution_check=check)

@@ -44,6 +44,7 @@ class FitResult:
         jacobian_u: the Jacobian of the residuals in ``u`` at the answer, (rows, free).
         jacobian_kind: ``"exact"`` (``jacfwd`` at the answer) or ``"broyden"`` (secant-updated
             from an earlier one: the statistical errors are approximate).
+        residuals_start: the normalised residuals at ``start`` (Levenberg–Marquardt only).
     """
 
     free: tuple
@@ -71,6 +72,7 @@ class FitResult:
     start: dict | None = None
     jacobian_u: list | None = None
     jacobian_kind: str = "exact"
+    residuals_start: list | None = None
 
     def to_json(self, tests: TestSet | None = None, start: dict | None = None,
                 true: dict | None = None) -> dict:
@@ -177,4 +179,5 @@ def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, ela
         history=state["history"], params_soil=space.to_params(jnp.asarray(u)),
         optimizer=optimizer, model=model.describe(), skipped=skipped, elapsed_s=elapsed,
         u=[float(v) for v in u], start=state.get("start"),
-        jacobian_u=[[float(x) for x in row] for row in J_u], jacobian_kind=kind)
+        jacobian_u=[[float(x) for x in row] for row in J_u], jacobian_kind=kind,
+        residuals_start=state.get("r_start"))

@@ -179,7 +179,17 @@ def test_discretisation_uncertainty_is_the_shift_between_the_finest_two(tmp_path
     a4, a8 = (s["params"]["A"] for s in staged.stages)
     # A (1 + 0.4/N) = 500: the fit absorbs the discretisation error
     assert a4 == pytest.approx(500.0 / 1.1, rel=1e-6) and a8 == pytest.approx(500.0 / 1.05, rel=1e-6)
-    assert staged.discretisation["A"] == pytest.approx(abs(a8 - a4))
+    assert staged.shift["A"] == pytest.approx(abs(a8 - a4))
+    # both fits converged clear of any edge: the linearised shift agrees with the measured one
+    # to second order (a Gauss-Newton step in ln A of a model linear in A), and the
+    # uncertainty is the larger of the two
+    check = staged.resolution_check
+    assert check["resolutions"] == (4, 8)
+    assert check["linearised_shift"]["A"] == pytest.approx(staged.shift["A"], rel=0.03)
+    assert staged.discretisation["A"] == max(staged.shift["A"], check["linearised_shift"]["A"])
+    # at a4 both models ran: the finer moves every prediction by (k8/k4 - 1) / 1 % uncertainty
+    np.testing.assert_allclose(check["prediction_change"], 100.0 * (1.05 / 1.1 - 1.0), rtol=1e-6)
+    assert check["rows"] == [m.label() for m in tests]
     # for N2 = 2 N1 the shift is the error left at N2 to leading order: here 0.91 of it, the
     # rest second order (the model's error is 10 % at N1 = 4)
     assert abs(a8 - 500.0) == pytest.approx(staged.discretisation["A"], rel=0.12)
@@ -192,6 +202,54 @@ def test_discretisation_uncertainty_is_the_shift_between_the_finest_two(tmp_path
     assert [s["name"] for s in record["done"]] == ["discretised4", "discretised8"]
     out = staged.to_json(tests)
     assert out["discretisation_uncertainty"]["A"] == staged.discretisation["A"]
+
+
+class Undershooting(Discretised):
+    """Forces too low at coarse resolution: force = A v / (1 + 0.4/N), so the fitted A falls
+    with N."""
+
+    def _group_predictor(self, config, quantities, velocities):
+        v = jnp.asarray(velocities)
+        return lambda p: p.A * v / (1.0 + 0.4 / self.resolution)
+
+
+def _lowest_usable_A():
+    """The smallest A of the paper's sand whose loading curve is monotone (bisection)."""
+    def usable(a):
+        try:
+            SandParams(A=a)  # concrete constants are checked on construction
+            return True
+        except ValueError:
+            return False
+    lo, hi = 1.0, 500.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if usable(mid) else (mid, hi)
+    return hi
+
+
+def test_a_fit_held_on_the_edge_of_the_usable_soils_does_not_hide_its_shift(tmp_path):
+    # The finer model wants an A below the lowest usable one (the monotone loading curve), the
+    # coarser one an A above it: the fine fit stops on the edge and the two fitted values
+    # understate the shift; the linearised shift, taken where both models ran, does not.
+    a_min = _lowest_usable_A()
+    a_star = a_min / 1.075  # a4 = 1.1 a* = 1.023 a_min (usable), a8 = 1.05 a* = 0.977 a_min
+    v = np.array([100.0, 200.0, 300.0, 400.0])
+    tests = TestSet(tuple(Measurement("flat", 0.0, R, float(a), "peak_force", a_star * float(a),
+                                      0.01 * a_star * float(a), "synthetic") for a in v))
+    chain = [calibrate.Stage(Undershooting(4), max_iter=30),
+             calibrate.Stage(Undershooting(8), max_iter=30)]
+    staged = calibrate.fit_stages(tests, chain, free=("A",), start={"A": 250.0},
+                                  state_dir=str(tmp_path), progress=False)
+    a4, a8 = (s["params"]["A"] for s in staged.stages)
+    true_shift = (1.1 - 1.05) * a_star
+    assert a4 == pytest.approx(1.1 * a_star, rel=1e-6)
+    assert a_min <= a8 < a4 and "edge of the usable soils" in staged.stages[1]["message"]
+    assert staged.shift["A"] < 0.6 * true_shift
+    lin = staged.resolution_check["linearised_shift"]["A"]
+    assert lin == pytest.approx(true_shift, rel=0.05)
+    assert staged.discretisation["A"] == lin
+    assert staged.combined["A"] >= lin
 
 
 def test_a_chain_resumes_across_stages(tmp_path):
