@@ -60,6 +60,10 @@ def _parser():
                         "errors) (model mpm only)")
     p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
                    help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
+    p.add_argument("--dtype", choices=("float64", "float32"),
+                   help="MPM: precision of the solver runs (default float64; float32 is 1.5 x "
+                        "faster, predictions within 4e-4; the fit stays float64) (model mpm "
+                        "only)")
     p.add_argument("--force", action="store_true",
                    help="MPM: fit even above the memory budget "
                         f"({validation.MEMORY_BUDGET / 2**30:g} GiB)")
@@ -148,7 +152,7 @@ def _option_problems(args):
     if args.model != "mpm":
         for flag, value in (("--resolution", args.resolution),
                             ("--max-duration", args.max_duration),
-                            ("--jacobian", args.jacobian)):
+                            ("--jacobian", args.jacobian), ("--dtype", args.dtype)):
             if value is not None:
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
@@ -240,8 +244,9 @@ def main(argv=None) -> int:
         if args.model == "mpm":
             from .stages import Stage, fit_stages
             resolutions = args.resolution or (4, 6)
-            models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6)
-                      for c in resolutions]
+            precision = {"dtype": args.dtype} if args.dtype else {}
+            models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6,
+                                 **precision) for c in resolutions]
             for m in models:
                 _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force, base)
             model = models[-1]

@@ -21,7 +21,12 @@ start 30 % off, three stages each start from the previous answer (:mod:`calibrat
 3. the MPM model at 6 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
    iterations at most.
 
-It prints the table (true, start, fitted, statistical and discretisation uncertainty) and
+The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
+within 4e-4; docs/calibration.md); the fit itself is float64.
+
+It prints the table (true, start, fitted, statistical and discretisation uncertainty), how far
+the finer resolution moves the predictions, warnings where the resolution or the edge of the
+usable soils limits the answer, and
 writes ``result.json``, ``summary.md`` and plots to ``out/demo_calibration``.  An interrupted
 demo continues where it stopped with ``--resume`` (stage by stage, iteration by iteration).
 
@@ -82,14 +87,14 @@ def mpm_demo(a) -> int:
           "more weakly and held to keep the demo short")
     print("Stages: analytic surrogate, then MPM at "
           + " and ".join(f"{c} cells/R" for c in a.resolutions)
-          + ", each from the previous answer; start 30 % off the truth\n")
+          + f" ({a.dtype} runs), each from the previous answer; start 30 % off the truth\n")
     # Each test runs on its own, as long and as deep as it needs (the model's default).  Every
     # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
     # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
     stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
     budget = [a.max_iter or (3 if k == len(a.resolutions) - 1 else 4)
               for k in range(len(a.resolutions))]
-    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c),
+    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c, dtype=a.dtype),
                                max_iter=n_it, jacobian="broyden")
                for c, n_it in zip(a.resolutions, budget)]
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
@@ -133,6 +138,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-iter", type=int, default=None,
                    help="iterations per MPM stage (default 4 at the coarse resolution(s), 3 at "
                         "the finest; analytic 30)")
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"),
+                   help="precision of the MPM runs (default float32: 1.5 x faster, forces as "
+                        "float64's to 4e-4; the fit itself is float64 either way)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")

@@ -274,7 +274,12 @@ class MPMModel(Model):
         batch_spread: largest ratio of durations within one vmapped batch (default 1: one
             run per velocity).
         wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
-        config_overrides: extra ``SimConfig`` fields (e.g. ``container_radius``).
+        config_overrides: extra ``SimConfig`` fields, e.g. ``container_radius``, or
+            ``dtype="float32"``: the runs in single precision, 1.5 x faster on 2 CPU cores
+            (the demo's nine tests: 31 s against 45-53 s at 6 cells per radius, 10.2 s
+            against 15.0 s at 4), predictions as float64's to 4e-4 (0.01 of the demo's data
+            uncertainties), ``jacfwd`` to 2.5 % (Frobenius norm; it is only 1.15 x faster).
+            The residuals and the fit stay float64.
     """
 
     name = "mpm"

@@ -209,6 +209,23 @@ def test_analytic_twin_bundled_noisy_data():
     assert 0.5 < r.chi2_reduced < 2.0
 
 
+def test_mpm_model_in_float32_predicts_what_float64_does():
+    # the runs in single precision, the residuals (and so the fit) in double
+    rows = tuple(Measurement("flat", 0.0, 0.01, v, "peak_force", 1.0, 1.0, "grid")
+                 for v in (200.0, 300.0))
+    tests, space = TestSet(rows), ParameterSpace(("A",))
+    u = jnp.asarray(space.to_unconstrained(SandParams()))
+    out = {}
+    for dtype in ("float64", "float32"):
+        model = calibrate.make_model("mpm", resolution=2, max_duration=20e-6, dtype=dtype)
+        r = _compiled(tests, model, space)[2](u)
+        assert r.dtype == jnp.float64
+        out[dtype] = 1.0 - np.asarray(r)  # residual = (1 - model)/1
+    assert np.all(out["float64"] > 1e3)
+    np.testing.assert_allclose(out["float32"], out["float64"], rtol=1e-3)
+    assert not np.array_equal(out["float32"], out["float64"])  # it did run in float32
+
+
 def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     model = calibrate.make_model("mpm", resolution=2, max_duration=40e-6)
     rows = tuple(Measurement("flat", 0.0, 0.01, v, q, 1.0, 1.0, "grid")

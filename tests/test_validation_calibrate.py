@@ -110,6 +110,7 @@ def refused(argv, capsys, text):
     (["--model", "mpm", "--resolution", "4,3"], "coarse to fine"),
     (["--model", "mpm", "--resolution", "4,2"], "'2' is outside [3, inf)"),
     (["--model", "analytic", "--jacobian", "broyden"], "--jacobian applies to --model mpm"),
+    (["--model", "analytic", "--dtype", "float32"], "--dtype applies to --model mpm"),
     (["--model", "mpm", "--jacobian", "broyden", "--optimizer", "adam"],
      "--jacobian broyden needs --optimizer lm"),
     (["--max-iter", "-1"], "--max-iter: '-1' is outside [0, 100000]"),
