@@ -232,8 +232,9 @@ def resolution_check(stages: list, base: AbstractSoil, bounds: dict | None = Non
     prev, last = stages[pair[0]], stages[pair[1]]
     r1, r2 = prev.get("residuals"), last.get("residuals_start")
     J, start = prev.get("jacobian_u"), last.get("start") or {}
-    if r1 is None or r2 is None or J is None or len(r1) != len(r2):
-        return None
+    if r1 is None or r2 is None or J is None or len(r1) != len(r2) or (
+            prev.get("rows") and last.get("rows") and prev["rows"] != last["rows"]):
+        return None  # not the same rows (or a record written before the check existed)
     x_prev = {n: float(v) for n, v in prev["params"].items()}
     if any(not math.isclose(float(start.get(n, math.nan)), v, rel_tol=1e-9, abs_tol=1e-300)
            for n, v in x_prev.items()):
