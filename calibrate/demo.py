@@ -18,11 +18,14 @@ start 30 % off, three stages each start from the previous answer (:mod:`calibrat
 1. the analytic surrogate (seconds), on the rows it can predict;
 2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, then Broyden
    updates, four iterations at most;
-3. the MPM model at 6 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
+3. the MPM model at 7 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
    iterations at most.
 
 The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
-within 4e-4; docs/calibration.md); the fit itself is float64.
+within 4e-4; docs/calibration.md); the fit itself is float64.  The working resolution, 7 cells
+per radius, is the finest whose stage keeps the demo within 10 minutes on 2 cores with float32
+runs (464 s in all; 4 and 6 cells per radius took 370 s and left A twice as far from the truth,
+benchmarks/README.md).
 
 It prints the table (true, start, fitted, statistical and discretisation uncertainty), how far
 the finer resolution moves the predictions, warnings where the resolution or the edge of the
@@ -54,7 +57,7 @@ OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
 #: alpha: the quasi-steady forces; A: the peaks); M is not determined by these data, B and G are
 #: (weaker) but held to keep the demo within 10 minutes (see the module docstring)
 MPM_FREE = ("n", "A", "alpha")
-MPM_RESOLUTIONS = (4, 6)
+MPM_RESOLUTIONS = (4, 7)
 
 
 def soil_summary(params: SandParams) -> None:
@@ -134,7 +137,7 @@ def main(argv=None) -> int:
     p.add_argument("--model", default=os.environ.get("JAXPEN_DEMO_MODEL", "mpm"),
                    choices=("mpm", "analytic", "piston"))
     p.add_argument("--resolutions", default=",".join(map(str, MPM_RESOLUTIONS)),
-                   help="MPM cells per radius of the MPM stages, coarse to fine (default 4,6)")
+                   help="MPM cells per radius of the MPM stages, coarse to fine (default 4,7)")
     p.add_argument("--max-iter", type=int, default=None,
                    help="iterations per MPM stage (default 4 at the coarse resolution(s), 3 at "
                         "the finest; analytic 30)")
