@@ -286,13 +286,17 @@ class _Progress:
             self.bar.close()
 
 
+#: the largest LM step in the fitted coordinates u (max-norm): a factor e^3 on a log-transformed
+#: constant; beyond it the linearisation that proposes the step is not trusted
+MAX_STEP = 3.0
+
 #: refused trials (constants that are not a usable soil) within one LM iteration before the
 #: fit stops on the edge of the usable soils
 _MAX_REFUSALS = 30
 
 
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
-            ftol, xtol, gtol, start_values, max_step=3.0, broyden=False, J0=None, **__):
+            ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a

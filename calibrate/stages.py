@@ -51,7 +51,7 @@ from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
 
 from .data import TestSet
-from .fit import FitResult, fit
+from .fit import MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
 from .model import Model
 
@@ -219,7 +219,8 @@ def resolution_check(stages: list, base: AbstractSoil, bounds: dict | None = Non
     data, limits what the fit can say.  ``linearised_shift`` is the shift of the fitted
     constants from ``N1`` to ``N2`` by one Gauss–Newton step with the coarser stage's Jacobian
     ``J`` (in ``u``): ``du = -J⁺ (r_N2 - r_N1)``, the residuals of both models at the same
-    constants.  It estimates the same quantity as the shift of the two fitted values, but
+    constants, shortened to the reach of one LM step (``calibrate.fit.MAX_STEP`` in the max-norm
+    of ``u``) where it is longer.  It estimates the same quantity as the shift of the two fitted values, but
     needs neither fit to converge or to stay clear of the edge of the usable soils: a model
     that cannot reach the data with any usable soil stops on that edge, and the shift of its
     fitted values then understates what the resolution changes.
@@ -245,6 +246,11 @@ def resolution_check(stages: list, base: AbstractSoil, bounds: dict | None = Non
     space = ParameterSpace(tuple(x_prev), base, bounds)
     u = space.to_unconstrained(x_prev)
     du = -np.linalg.lstsq(np.asarray(J, dtype=float), r2 - r1, rcond=None)[0]
+    # no further than one LM step may go: where the data barely determine a constant the
+    # Gauss-Newton step is huge, and its linearisation says nothing beyond that reach
+    big = float(np.max(np.abs(du))) if du.size else 0.0
+    if big > MAX_STEP:
+        du = du * (MAX_STEP / big)
     x1 = space.to_physical(jnp.asarray(u + du))
     # r = (value - model) / uncertainty: r_N1 - r_N2 = (model_N2 - model_N1) / uncertainty
     return {"resolutions": (prev["model"].get("resolution"), last["model"].get("resolution")),

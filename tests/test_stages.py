@@ -252,6 +252,27 @@ def test_a_fit_held_on_the_edge_of_the_usable_soils_does_not_hide_its_shift(tmp_
     assert staged.combined["A"] >= lin
 
 
+def test_the_linearised_shift_goes_no_further_than_one_lm_step():
+    # a constant the data barely determine (a tiny Jacobian) asks for a huge Gauss-Newton step;
+    # the check takes it only as far as one LM step may go
+    from calibrate.fit import MAX_STEP
+    from calibrate.stages import resolution_check
+    rows = ["a", "b"]
+    prev = {"params": {"A": 500.0}, "residuals": [0.0, 0.0], "jacobian_u": [[1e-6], [1e-6]],
+            "model": {"name": "m", "resolution": 4}, "rows": rows}
+    last = {"params": {"A": 480.0}, "residuals_start": [1.0, 1.0], "start": {"A": 500.0},
+            "model": {"name": "m", "resolution": 8}, "rows": rows}
+    check = resolution_check([prev, last], SandParams())
+    space = ParameterSpace(("A",), SandParams())
+    u = space.to_unconstrained({"A": 500.0})
+    reach = abs(float(space.to_physical(jnp.asarray(u - MAX_STEP))["A"]) - 500.0)
+    assert check["linearised_shift"]["A"] == pytest.approx(reach, rel=1e-12)
+    np.testing.assert_allclose(check["prediction_change"], [-1.0, -1.0])
+    # other rows, or a finer stage that did not start where the coarser one ended: no check
+    assert resolution_check([prev, dict(last, rows=["a", "c"])], SandParams()) is None
+    assert resolution_check([prev, dict(last, start={"A": 490.0})], SandParams()) is None
+
+
 def test_a_chain_resumes_across_stages(tmp_path):
     tests = _data()
     full = calibrate.fit_stages(tests, _chain(), free=("A", "alpha"), start={"A": 400.0},
