@@ -414,21 +414,14 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
             state["r"], state["J"] = r.tolist(), J.tolist()
         state["history"].append({"iteration": state["iteration"], "loss": loss,
                                  "accepted": accepted, "lam": state["lam"],
-                                 **({"refusals": refusals} if refusals else {}),
+                                 **({"refusals": refusals, "refused_because": why}
+                                    if refusals else {}),
                                  **({"unusable_soil": unusable[0]} if unusable else {}),
                                  **({"unstable": unstable} if unstable else {})})
-        if state["converged"] and refusals and not unusable:
-            # converged with its last steps cut short by the edge: say so, it is not an
-            # interior optimum
-            state["message"] += f", on the edge of the usable soils ({why})"
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:
         state["message"] = f"stopped at max_iter = {max_iter}"
-        last = state["history"][-1] if state["history"] else {}
-        if last.get("refusals"):
-            state["message"] += (", on the edge of the usable soils (its last trial steps were "
-                                 "refused: not a usable soil)")
     _save(state_path, state, None)
     return state
 

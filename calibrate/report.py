@@ -86,7 +86,7 @@ def discretisation_notes(staged) -> list[str]:
                          f"uncertainty (most: {worst}); the discretisation error of the model, "
                          "not the data, limits these constants, and a shift measured between "
                          "two such resolutions is itself uncertain: use finer ones")
-    if "edge of the usable soils" in staged.final.message:
+    if staged.final.ended_on_edge:
         lines.append("warning: the last fit stopped on the edge of the usable soils: no usable "
                      "soil brings this model's forces to the data at this resolution, so the "
                      "fitted constants are held there, not determined by the data")

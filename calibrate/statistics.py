@@ -74,6 +74,13 @@ class FitResult:
     jacobian_kind: str = "exact"
     residuals_start: list | None = None
 
+    @property
+    def ended_on_edge(self) -> bool:
+        """Whether the fit ended on the edge of the usable soils: its last iteration refused
+        trial constants that are not a usable soil (the answer is held there, not an interior
+        optimum)."""
+        return _ended_on_edge(self.history)
+
     def to_json(self, tests: TestSet | None = None, start: dict | None = None,
                 true: dict | None = None) -> dict:
         rows = []
@@ -103,6 +110,22 @@ class FitResult:
         if true is not None:
             out["true"] = true
         return out
+
+
+def _ended_on_edge(history) -> bool:
+    last = history[-1] if history else {}
+    return bool(last.get("refusals") or last.get("unusable_soil"))
+
+
+def _message(state) -> str:
+    """The stop message, with the edge of the usable soils named where the last iteration's
+    trial steps were refused but the stop had another reason (a tolerance, the budget)."""
+    message = state.get("message", "")
+    last = state["history"][-1] if state["history"] else {}
+    if last.get("refusals") and not last.get("unusable_soil"):
+        why = last.get("refused_because", "its last trial steps were refused: not a usable soil")
+        message += f", on the edge of the usable soils ({why})"
+    return message
 
 
 def _name_direction(names, v, threshold=0.3):
@@ -173,7 +196,7 @@ def _summarise(u, state, tests, model, space, ev, rcond, skipped, optimizer, ela
         stderr_stated={n: (float(e) if np.isfinite(e) else None) for n, e in zip(names, err_stated)},
         correlation=[clean(row) for row in corr], residuals=[float(v) for v in r],
         predictions=[float(v) for v in preds], loss=loss, iterations=int(state["iteration"]),
-        converged=bool(state.get("converged", False)), message=state.get("message", ""),
+        converged=bool(state.get("converged", False)), message=_message(state),
         singular_values=[float(s) for s in S], singular_vectors=[clean(v) for v in Vt],
         undetermined=undetermined, chi2_reduced=float(s2) if m > p else float("nan"),
         history=state["history"], params_soil=space.to_params(jnp.asarray(u)),

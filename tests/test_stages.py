@@ -190,6 +190,7 @@ def test_discretisation_uncertainty_is_the_shift_between_the_finest_two(tmp_path
     # at a4 both models ran: the finer moves every prediction by (k8/k4 - 1) / 1 % uncertainty
     np.testing.assert_allclose(check["prediction_change"], 100.0 * (1.05 / 1.1 - 1.0), rtol=1e-6)
     assert check["rows"] == [m.label() for m in tests]
+    assert not staged.final.ended_on_edge
     # for N2 = 2 N1 the shift is the error left at N2 to leading order: here 0.91 of it, the
     # rest second order (the model's error is 10 % at N1 = 4)
     assert abs(a8 - 500.0) == pytest.approx(staged.discretisation["A"], rel=0.12)
@@ -245,6 +246,7 @@ def test_a_fit_held_on_the_edge_of_the_usable_soils_does_not_hide_its_shift(tmp_
     true_shift = (1.1 - 1.05) * a_star
     assert a4 == pytest.approx(1.1 * a_star, rel=1e-6)
     assert a_min <= a8 < a4 and "edge of the usable soils" in staged.stages[1]["message"]
+    assert staged.final.ended_on_edge and "not monotone" in staged.final.message
     assert staged.shift["A"] < 0.6 * true_shift
     lin = staged.resolution_check["linearised_shift"]["A"]
     assert lin == pytest.approx(true_shift, rel=0.05)
