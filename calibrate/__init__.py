@@ -26,13 +26,15 @@ from .fit import fit, residual_function
 from .space import DEFAULT_FREE, ParameterSpace
 from .state import StateMismatch
 from .statistics import FitResult
-from .model import AnalyticModel, MPMModel, Model, PistonModel, make_model
+from .model import (AnalyticModel, ExtrapolatedModel, MPMModel, Model, PistonModel, make_model,
+                    richardson_weight)
 from .report import write_report
 from .stages import Stage, StagedFit, fit_stages
 
 __all__ = ["load_tests", "TestSet", "Measurement", "DataError", "fit", "FitResult",
            "ParameterSpace", "residual_function", "StateMismatch", "DEFAULT_FREE", "Model",
-           "AnalyticModel", "PistonModel", "MPMModel", "make_model", "Stage",
+           "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedModel", "richardson_weight",
+           "make_model", "Stage",
            "StagedFit", "fit_stages", "write_report", "data_path"]
 
 

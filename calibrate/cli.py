@@ -11,6 +11,9 @@ With ``--model mpm`` the fit is multi-fidelity (:mod:`calibrate.stages`): the an
 surrogate first, then the MPM solver at each ``--resolution`` in turn (e.g. ``4,6``), each
 stage from the previous answer; with two or more resolutions the table gives every constant's
 discretisation uncertainty (its shift between the two finest) beside its statistical error.
+With ``--extrapolate N`` (or ``inf``) the last stage fits the two finest resolutions
+Richardson-extrapolated to ``N`` cells per radius, and the discretisation uncertainty is how
+much the answer depends on the assumed order of convergence (``--order``, default 1).
 Every iteration prints its time and the time left; ``--resume`` continues across stages.
 
 Bad input (unreadable file, bad rows, unknown or repeated constants, an option given twice,
@@ -53,6 +56,13 @@ def _parser():
     p.add_argument("--resolution", type=_resolutions,
                    help="MPM cells per nose radius, one value or several coarse to fine, e.g. "
                         "4,6 (model mpm only; default 4,6)")
+    p.add_argument("--extrapolate", metavar="N|inf", type=_target,
+                   help="fit the two finest --resolution runs Richardson-extrapolated to N "
+                        "cells per radius (inf: the continuum, for measurements; the "
+                        "resolution synthetic data were made at, for a twin experiment) "
+                        "instead of the finest alone (model mpm only)")
+    p.add_argument("--order", type=num(0, 10, lo_open=True),
+                   help="assumed order of convergence of --extrapolate (default 1)")
     p.add_argument("--jacobian", choices=("exact", "broyden"),
                    help="MPM stages: jacfwd at every accepted point (exact, default), or one at "
                         "the start / inherited from the coarser stage and Broyden-updated "
@@ -91,6 +101,20 @@ def _parser():
                                         hint=validation.HINTS["radius"]),
                    help="body radius, m (default 0.01)")
     return p
+
+
+def _target(text):
+    import argparse
+    if text.strip().lower() in ("inf", "infinity", "continuum"):
+        return float("inf")
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a resolution in cells per radius "
+                                         "(a number > 0) or inf for the continuum")
+    return value
 
 
 def _resolutions(text):
@@ -152,10 +176,21 @@ def _option_problems(args):
     if args.model != "mpm":
         for flag, value in (("--resolution", args.resolution),
                             ("--max-duration", args.max_duration),
-                            ("--jacobian", args.jacobian), ("--dtype", args.dtype)):
+                            ("--jacobian", args.jacobian), ("--dtype", args.dtype),
+                            ("--extrapolate", args.extrapolate), ("--order", args.order)):
             if value is not None:
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
+    if args.model == "mpm" and args.extrapolate is not None:
+        res = args.resolution or (4, 6)
+        if len(res) < 2:
+            problems.append(f"--extrapolate needs two resolutions at least (got --resolution "
+                            f"{res[0]}); give e.g. --resolution 4,7")
+        elif not args.extrapolate > res[-1]:
+            problems.append(f"--extrapolate {args.extrapolate:g} is not finer than the finest "
+                            f"resolution {res[-1]}; give a larger N, or inf")
+    if args.order is not None and args.extrapolate is None:
+        problems.append("--order applies to --extrapolate only; drop it or give --extrapolate")
     if args.jacobian == "broyden" and args.optimizer != "lm":
         problems.append(f"--jacobian broyden needs --optimizer lm (got {args.optimizer})")
     if args.learning_rate is not None and args.optimizer != "adam":
@@ -249,6 +284,11 @@ def main(argv=None) -> int:
                                  **precision) for c in resolutions]
             for m in models:
                 _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force, base)
+            if args.extrapolate is not None:
+                from .model import ExtrapolatedModel
+                target = None if args.extrapolate == float("inf") else args.extrapolate
+                models[-1] = ExtrapolatedModel(models[-2], models[-1], order=args.order or 1.0,
+                                               target_resolution=target)
             model = models[-1]
             # the analytic surrogate starts the chain where it can predict with the soil
             surrogate = make_model("analytic")

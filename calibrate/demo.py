@@ -18,14 +18,21 @@ start 30 % off, three stages each start from the previous answer (:mod:`calibrat
 1. the analytic surrogate (seconds), on the rows it can predict;
 2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, then Broyden
    updates, four iterations at most;
-3. the MPM model at 7 cells per radius from the coarse stage's Jacobian, Broyden-updated, three
-   iterations at most.
+3. the MPM model at 7 cells per radius from the coarse stage's Jacobian, scaled to its forces
+   and Broyden-updated, three iterations at most.
+
+``--extrapolate`` makes the working stage fit the runs at 4 and 7 cells per radius
+Richardson-extrapolated to the 16 cells per radius the data were made at
+(:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), after a coarse stage that
+only takes the Jacobian.  At the true constants that model is five times closer to the data
+than 7 cells per radius alone (chi^2 65 against 311), because the hemisphere's and the cone's
+forces converge at order 2 between 4 and 7 cells per radius.  The flat nose's do not, and
+within the demo's budget the extrapolated fit does not end nearer the truth than the plain one
+(benchmarks/README.md), so it is not the default.  Its discretisation uncertainty is how far the
+fitted constants move if the order were 1 instead (docs/calibration.md).
 
 The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
-within 4e-4; docs/calibration.md); the fit itself is float64.  The working resolution, 7 cells
-per radius, is the finest whose stage keeps the demo within 10 minutes on 2 cores with float32
-runs (464 s in all; 4 and 6 cells per radius took 370 s and left A twice as far from the truth,
-benchmarks/README.md).
+within 4e-4; docs/calibration.md); the fit itself is float64.
 
 It prints the table (true, start, fitted, statistical and discretisation uncertainty), how far
 the finer resolution moves the predictions, warnings where the resolution or the edge of the
@@ -58,6 +65,10 @@ OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
 #: (weaker) but held to keep the demo within 10 minutes (see the module docstring)
 MPM_FREE = ("n", "A", "alpha")
 MPM_RESOLUTIONS = (4, 7)
+#: the resolution (cells per radius) the bundled twin data were made at (twin.csv's header)
+DATA_RESOLUTION = 16
+#: the order of convergence the extrapolation assumes (see the module docstring)
+DEMO_ORDER = 2.0
 
 
 def soil_summary(params: SandParams) -> None:
@@ -67,6 +78,26 @@ def soil_summary(params: SandParams) -> None:
     print(f"  f(rho1 = {float(r1):.0f}) = {float(p1) / 1e6:.2f} MPa, "
           f"f(rho4 = {float(r4):.0f}) = {float(p4) / 1e6:.2f} MPa; loading sound speed "
           f"{float(c[0]):.1f} m/s at rho1, {float(c[1]):.1f} m/s at rho4")
+
+
+def mpm_stages(resolutions, dtype="float32", extrapolate=False, order=DEMO_ORDER,
+               max_iter=None) -> list:
+    """The demo's MPM stages, coarse to fine (``max_iter``: the budget of every stage that
+    fits; default 4, and 3 for the last)."""
+    import calibrate
+    mpm = [calibrate.MPMModel(resolution=c, dtype=dtype) for c in resolutions]
+    models, budget = list(mpm), [4] * (len(mpm) - 1) + [3]
+    if extrapolate and len(mpm) >= 2:
+        # The working stage: the two finest resolutions extrapolated to the data's own.  The
+        # coarse stage before it only takes the Jacobian (jacfwd) the working stage starts
+        # from: fitted on its own it would pull the constants to its biased optimum (A about
+        # 160 m/s), which the working stage would first have to undo.
+        models[-1] = calibrate.ExtrapolatedModel(mpm[-2], mpm[-1], order=order,
+                                                 target_resolution=DATA_RESOLUTION)
+        budget = [4] * (len(mpm) - 2) + [0, 3]
+    budget = [max_iter if max_iter is not None and b else b for b in budget]
+    return [calibrate.Stage(m, max_iter=n_it, jacobian="broyden")
+            for m, n_it in zip(models, budget)]
 
 
 def mpm_demo(a) -> int:
@@ -88,18 +119,22 @@ def mpm_demo(a) -> int:
     print(f"Fitting {', '.join(MPM_FREE)}; {', '.join(held)} held at the paper's values (in this "
           "twin experiment: the truth). These data leave M undetermined; B and G are determined "
           "more weakly and held to keep the demo short")
-    print("Stages: analytic surrogate, then MPM at "
-          + " and ".join(f"{c} cells/R" for c in a.resolutions)
-          + f" ({a.dtype} runs), each from the previous answer; start 30 % off the truth\n")
+    if a.extrapolate and len(a.resolutions) >= 2:
+        n1, n2 = a.resolutions[-2:]
+        print("Stages: analytic surrogate; MPM at " + " and ".join(
+            f"{c} cells/R" for c in a.resolutions[:-1]) + f" (at {n1}: the Jacobian only); then "
+            f"MPM at {n1} and {n2} cells/R extrapolated to {DATA_RESOLUTION} cells/R, the "
+            f"resolution of the data, assuming order {a.order:g} ({a.dtype} runs); each from "
+            "the previous answer; start 30 % off the truth\n")
+    else:
+        print("Stages: analytic surrogate, then MPM at "
+              + " and ".join(f"{c} cells/R" for c in a.resolutions)
+              + f" ({a.dtype} runs), each from the previous answer; start 30 % off the truth\n")
     # Each test runs on its own, as long and as deep as it needs (the model's default).  Every
     # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
     # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
     stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
-    budget = [a.max_iter or (3 if k == len(a.resolutions) - 1 else 4)
-              for k in range(len(a.resolutions))]
-    stages += [calibrate.Stage(calibrate.MPMModel(resolution=c, dtype=a.dtype),
-                               max_iter=n_it, jacobian="broyden")
-               for c, n_it in zip(a.resolutions, budget)]
+    stages += mpm_stages(a.resolutions, a.dtype, a.extrapolate, a.order, a.max_iter)
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
                                   state_dir=a.out, resume=a.resume, progress=not a.no_progress,
                                   ftol=1e-3, xtol=1e-3, gtol=1e-6)
@@ -144,6 +179,14 @@ def main(argv=None) -> int:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),
                    help="precision of the MPM runs (default float32: 1.5 x faster, forces as "
                         "float64's to 4e-4; the fit itself is float64 either way)")
+    p.add_argument("--extrapolate", action="store_true",
+                   help="the working stage fits the two finest resolutions Richardson-"
+                        "extrapolated to the data's resolution (16 cells/R) instead of the "
+                        "finest alone; the coarse stage then only takes the Jacobian")
+    p.add_argument("--order", type=float, default=DEMO_ORDER,
+                   help="with --extrapolate: the assumed order of convergence (default 2: the "
+                        "hemisphere's and cone's between 4 and 7 cells/R; the discretisation "
+                        "uncertainty is the answer's dependence on it against order 1)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")

@@ -132,7 +132,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
         skip_unsupported: bool = True, bounds: dict | None = None,
         callback: Callable | None = None, jacobian: str = "exact",
-        initial_jacobian=None) -> FitResult:
+        initial_jacobian=None, initial_jacobian_residuals=None) -> FitResult:
     """Fit the free soil constants to a test set.
 
     Args:
@@ -168,6 +168,11 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             Jacobian (an approximation: said so in :attr:`FitResult.jacobian_kind`).
         initial_jacobian: ``(rows, free)`` Jacobian of the residuals in ``u`` for
             ``jacobian="broyden"``; ignored when its shape does not match.
+        initial_jacobian_residuals: the residuals of the model ``initial_jacobian`` belongs
+            to, at ``start``.  With them each row of the Jacobian is scaled by the ratio of
+            this model's prediction to that model's there (the same relative sensitivities):
+            a coarse resolution's Jacobian is as much too large as its forces, and unscaled it
+            would shorten every step by that ratio until Broyden's updates caught up.
     """
     t_start = time.perf_counter()
     model = make_model(model) if isinstance(model, str) else model
@@ -218,6 +223,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             J0 = np.asarray(initial_jacobian, dtype=float) if initial_jacobian is not None else None
             if J0 is not None and J0.shape != (len(used), len(space.free)):
                 J0 = None
+            if J0 is not None and initial_jacobian_residuals is not None:
+                r_old = np.asarray(initial_jacobian_residuals, dtype=float)
+                J0 = J0 if r_old.shape != (len(used),) else (J0, r_old)
         state = runner(optimizer, u0, trial, ev, max_iter, state_path, saved, fingerprint,
                        reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
                        gtol=gtol, start_values={n: float(v) for n, v in
@@ -319,7 +327,14 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     if broyden and "J" in state:
         r, J = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
     elif broyden and J0 is not None:
-        r, J = ev.residuals(u), J0
+        r = ev.residuals(u)
+        J = J0
+        if isinstance(J0, tuple):  # (J, residuals of its model at u): scale by F_new / F_old
+            J, r_old = J0
+            y, s = np.asarray(ev.tests.values), np.asarray(ev.tests.uncertainties)
+            ratio = (y - s * r) / (y - s * r_old)
+            ok = np.isfinite(ratio) & (ratio > 0)
+            J = J * np.where(ok, ratio, 1.0)[:, None]
     else:
         r, J = ev.residuals_and_jacobian(u)
     if broyden:
@@ -352,7 +367,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         # an iteration: a fit whose optimum lies on the edge of the usable soils (a coarse
         # model softening the sand) moves along that edge instead of spending its iteration
         # budget on refused steps.
-        refusals, why = 0, None
+        refusals, why, lam_earned = 0, None, lam
         while True:
             step = np.linalg.solve(H + lam * np.eye(len(u)), -g)
             big = np.max(np.abs(step))
@@ -391,7 +406,11 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 u = u_try
                 r, J = (r_try, J) if broyden else ev.residuals_and_jacobian(u)
                 loss = 0.5 * float(r @ r)
-                state["lam"] = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                # Refusals cost no run and say nothing about how well the quadratic model
+                # predicted the loss, so the damping they needed is not carried over: the next
+                # iteration starts from what the accepted step earned, and damps again within
+                # the iteration if its step leaves the usable soils.
+                state["lam"] = lam_earned * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 state["nu"] = 2.0
                 g_new = J.T @ r
                 if decrease <= ftol * max(loss, 1e-300) or loss == 0.0:

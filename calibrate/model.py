@@ -50,7 +50,8 @@ from jaxpen.soil_model import AbstractSoil
 
 from .data import Measurement, TestSet
 
-__all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "make_model", "MODELS"]
+__all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedModel",
+           "richardson_weight", "make_model", "MODELS"]
 
 
 class Model(abc.ABC):
@@ -393,6 +394,108 @@ class MPMModel(Model):
             return values[np.arange(len(quantities)), column]
 
         return fn
+
+
+
+def richardson_weight(coarse: float, fine: float, order: float = 1.0,
+                      target: float | None = None) -> float:
+    """The weight ``w`` of the Richardson estimate ``F_target = F_fine + w (F_fine - F_coarse)``
+    for an error ``C N^-order`` at ``N`` cells per radius: ``w = (fine^-p - target^-p) /
+    (coarse^-p - fine^-p)`` (``target=None``: the continuum, ``target^-p = 0``).
+
+    For the first-order pair 4, 7: 1.33 to the continuum, 0.75 to 16 cells per radius."""
+    if not (0 < coarse < fine) or (target is not None and not target > fine) or not order > 0:
+        raise ValueError(f"need 0 < coarse < fine < target and order > 0 (got coarse={coarse}, "
+                         f"fine={fine}, target={target}, order={order})")
+    t = 0.0 if target is None else float(target) ** -order
+    return (float(fine) ** -order - t) / (float(coarse) ** -order - float(fine) ** -order)
+
+
+class ExtrapolatedModel(Model):
+    """The MPM solver at two resolutions, Richardson-extrapolated to a finer one.
+
+    ``predict = F_fine + w (F_fine - F_coarse)`` with ``w`` from :func:`richardson_weight`:
+    the force the solver would give at ``target_resolution`` cells per radius (``None``: the
+    continuum, for measurements) if its error were ``C N^-order`` at ``N`` cells per radius.
+    Each prediction costs one run at each resolution (at 4 and 7 cells per radius the coarse
+    run adds a fifth to the fine one's cost), and the extrapolation is differentiable like
+    the runs.
+
+    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 7-85 %
+    above those at 16 cells per radius, and a fit through a single resolution moves the
+    constants to absorb that bias (the demo's A: 203 m/s against a true 500 at 7 cells per
+    radius).  The bias shrinks with the resolution in a regular way for the hemisphere and the
+    cone (close to first order from 5 cells per radius on; faster between 4 and 5), less so
+    for the flat nose, whose forces converge unevenly (benchmarks/README.md).  The order is
+    an assumption: :func:`calibrate.stages.extrapolation_check` measures how much the fitted
+    constants depend on it (``order`` against ``alternative_order``), and that is their
+    discretisation uncertainty.
+
+    Args:
+        coarse, fine: the two :class:`MPMModel` (``coarse.resolution < fine.resolution``).
+        order: the assumed order of convergence ``p`` (default 1: the scheme's asymptotic
+            order).
+        alternative_order: the order the answer's dependence on ``p`` is measured against
+            (default 2 for ``order < 1.5``, else 1).
+        target_resolution: cells per radius extrapolated to; ``None`` (default): the
+            continuum.  In a twin experiment whose data the solver made at ``N_data`` cells
+            per radius, ``N_data``: the model that made the data is the one to recover.
+    """
+
+    name = "extrapolated"
+    cheap = False
+
+    def __init__(self, coarse: Model, fine: Model, order: float = 1.0,
+                 target_resolution: float | None = None, alternative_order: float | None = None):
+        for m, which in ((coarse, "coarse"), (fine, "fine")):
+            if not isinstance(getattr(m, "resolution", None), (int, float)):
+                raise TypeError(f"{which} must be a model with a resolution, e.g. an MPMModel "
+                                f"(got {type(m).__name__})")
+        self.coarse, self.fine = coarse, fine
+        #: whose Jacobian is a fair start for this one's (the same rows and constants)
+        self.family = getattr(coarse, "family", coarse.name)
+        self.order = float(order)
+        self.alternative_order = float(alternative_order if alternative_order is not None
+                                       else (2.0 if self.order < 1.5 else 1.0))
+        self.target_resolution = None if target_resolution is None else float(target_resolution)
+        self.weight = richardson_weight(coarse.resolution, fine.resolution, self.order,
+                                        self.target_resolution)
+        richardson_weight(coarse.resolution, fine.resolution, self.alternative_order,
+                          self.target_resolution)  # refused now, not after the fit
+        self.soil_models = fine.soil_models
+
+    @property
+    def resolutions(self) -> tuple[int, int]:
+        return (self.coarse.resolution, self.fine.resolution)
+
+    @property
+    def label(self) -> str:
+        target = "inf" if self.target_resolution is None else f"{self.target_resolution:g}"
+        return f"{self.family}{self.coarse.resolution},{self.fine.resolution}->{target}"
+
+    def describe(self):
+        return {"name": self.name, "family": self.family, "coarse": self.coarse.describe(),
+                "fine": self.fine.describe(), "order": self.order,
+                "alternative_order": self.alternative_order,
+                "target_resolution": self.target_resolution, "weight": self.weight}
+
+    def unsupported(self, m):
+        return self.coarse.unsupported(m) or self.fine.unsupported(m)
+
+    def static_key(self, tests: TestSet, params: AbstractSoil):
+        return (self.coarse.static_key(tests, params), self.fine.static_key(tests, params))
+
+    def predictor(self, tests: TestSet, key=None) -> Callable[[AbstractSoil], jax.Array]:
+        k1, k2 = (None, None) if key is None else key
+        coarse = self.coarse.predictor(tests, k1)
+        fine = self.fine.predictor(tests, k2)
+        w = self.weight
+
+        def predict(params: AbstractSoil) -> jax.Array:
+            f2 = fine(params)
+            return f2 + w * (f2 - coarse(params))
+
+        return predict
 
 
 MODELS = {"analytic": AnalyticModel, "piston": PistonModel, "mpm": MPMModel}

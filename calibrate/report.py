@@ -66,6 +66,8 @@ def discretisation_notes(staged) -> list[str]:
     from .stages import _finest_pair
     free = list(staged.final.free)
     check = staged.resolution_check
+    if check and check.get("kind") == "extrapolated":
+        return _extrapolation_notes(staged, check, free)
     lines = []
     lin = check["linearised_shift"] if check else {}
     n1, n2 = (st["model"].get("resolution") for st in _finest_pair(staged.stages))
@@ -76,22 +78,56 @@ def discretisation_notes(staged) -> list[str]:
                  + (", ".join(f"{n} {_fmt(lin.get(n), 2)}" for n in free) if lin else "n/a")
                  + ")")
     if check:
-        change = np.abs(np.asarray(check["prediction_change"], dtype=float))
+        change, text, worst = _moves(check, "prediction_change")
         lines.append(f"from {n1} to {n2} cells/R the predictions at the same constants move by "
-                     f"{change.min():.1f} to {change.max():.1f} data uncertainties (median "
-                     f"{np.median(change):.1f})")
+                     f"{text} data uncertainties")
         if change.max() > 1.0:
-            worst = check["rows"][int(np.argmax(change))] if check["rows"] else "one row"
             lines.append(f"warning: the resolution moves the predictions by more than the data's "
                          f"uncertainty (most: {worst}); the discretisation error of the model, "
                          "not the data, limits these constants, and a shift measured between "
                          "two such resolutions is itself uncertain: use finer ones")
-    if staged.final.ended_on_edge:
-        lines.append("warning: the last fit stopped on the edge of the usable soils: no usable "
-                     "soil brings this model's forces to the data at this resolution, so the "
-                     "fitted constants are held there, not determined by the data")
-    return lines
+    return lines + _edge_warning(staged)
 
+
+def _moves(check, key):
+    """``(|values|, "a to b (median c)", label of the largest)`` of one per-row list of a
+    resolution check."""
+    values = np.abs(np.asarray(check[key], dtype=float))
+    worst = check["rows"][int(np.argmax(values))] if check.get("rows") else "one row"
+    return (values, f"{values.min():.1f} to {values.max():.1f} (median "
+                    f"{np.median(values):.1f})", worst)
+
+
+def _edge_warning(staged) -> list[str]:
+    if not staged.final.ended_on_edge:
+        return []
+    return ["warning: the last fit stopped on the edge of the usable soils: no usable soil "
+            "brings this model's forces to the data at this resolution, so the fitted "
+            "constants are held there, not determined by the data"]
+
+
+def _extrapolation_notes(staged, check, free) -> list[str]:
+    (n1, n2), (p, p_alt) = check["resolutions"], check["orders"]
+    target = check["target_resolution"]
+    where = "the continuum" if target is None else f"{target:g} cells/R"
+    lines = [f"model: the MPM solver at {n1} and {n2} cells/R, Richardson-extrapolated to {where} "
+             f"assuming order {p:g}",
+             f"discr. err: how much the fitted values depend on that order: the linearised shift "
+             f"from order {p:g} to {p_alt:g} ("
+             + ", ".join(f"{n} {_fmt(check['linearised_shift'].get(n), 2)}" for n in free) + ")",
+             f"the extrapolation moved the constants from what {n2} cells/R alone would fit by "
+             "about (linearised) "
+             + ", ".join(f"{n} {_fmt(check['fine_alone_shift'].get(n), 2)}" for n in free)]
+    _, change, _ = _moves(check, "prediction_change")
+    order, order_text, worst = _moves(check, "order_change")
+    lines.append(f"from {n1} to {n2} cells/R the predictions move by {change} data "
+                 f"uncertainties; order {p_alt:g} instead of {p:g} moves the extrapolated ones "
+                 f"by {order_text}")
+    if order.max() > 1.0:
+        lines.append(f"warning: the assumed order moves some extrapolated predictions by more "
+                     f"than the data's uncertainty (most: {worst}): the resolutions are not "
+                     "fine enough for the extrapolation to be sure; use finer ones")
+    return lines + _edge_warning(staged)
 
 def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None) -> str:
     md = ["# Calibration summary", ""]
@@ -114,10 +150,17 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None
            summary_table(result, start, true,
                          staged.discretisation if staged is not None else None), "```", ""]
     if staged is not None:
+        check = staged.resolution_check or {}
+        if check.get("kind") == "extrapolated":
+            how = ("The last stage fits the two finest resolutions Richardson-extrapolated; its "
+                   "discretisation uncertainty is how much the fitted values depend on the "
+                   "assumed order of convergence (linearised, where both resolutions ran).")
+        else:
+            how = ("The discretisation uncertainty is the shift of each constant between the "
+                   "two finest resolutions (last two MPM stages), measured from the two fitted "
+                   "values and linearised where both resolutions ran; the larger of the two.")
         md += ["## Stages (multi-fidelity)", "", "Each stage starts from the previous answer. "
-               "The discretisation uncertainty is the shift of each constant between the two "
-               "finest resolutions (last two MPM stages), measured from the two fitted values "
-               "and linearised where both resolutions ran; the larger of the two.", ""]
+               + how, ""]
         md += [f"- {line}" for line in discretisation_notes(staged)] + ["",
                "| stage | iterations | time (s) | reduced χ² | " + " | ".join(result.free) + " |",
                "|---" * (4 + len(result.free)) + "|"]

@@ -75,6 +75,9 @@ class Stage:
 
     @property
     def name(self) -> str:
+        label = getattr(self.model, "label", None)
+        if label is not None:
+            return label.replace("->", "-to-").replace(",", "-")
         res = getattr(self.model, "resolution", None)
         return self.model.name + (f"{res}" if res is not None else "")
 
@@ -245,18 +248,96 @@ def resolution_check(stages: list, base: AbstractSoil, bounds: dict | None = Non
         return None
     space = ParameterSpace(tuple(x_prev), base, bounds)
     u = space.to_unconstrained(x_prev)
-    du = -np.linalg.lstsq(np.asarray(J, dtype=float), r2 - r1, rcond=None)[0]
-    # no further than one LM step may go: where the data barely determine a constant the
-    # Gauss-Newton step is huge, and its linearisation says nothing beyond that reach
+    # r = (value - model) / uncertainty: r_N1 - r_N2 = (model_N2 - model_N1) / uncertainty
+    return {"kind": "resolutions",
+            "resolutions": (prev["model"].get("resolution"), last["model"].get("resolution")),
+            "rows": list(last.get("rows") or []),
+            "prediction_change": [float(c) for c in r1 - r2],
+            "linearised_shift": _linearised_step(J, r2 - r1, space, u)}
+
+
+def _linearised_step(J, dr, space, u):
+    """Physical ``{name: |dx|}`` of one Gauss–Newton step ``du = -J⁺ dr`` from ``u``, no
+    longer than one LM step (``MAX_STEP`` in the max-norm of ``u``)."""
+    du = -np.linalg.lstsq(np.asarray(J, dtype=float), dr, rcond=None)[0]
+    # where the data barely determine a constant the Gauss-Newton step is huge, and its
+    # linearisation says nothing beyond the reach of one LM step
     big = float(np.max(np.abs(du))) if du.size else 0.0
     if big > MAX_STEP:
         du = du * (MAX_STEP / big)
+    x0 = space.to_physical(jnp.asarray(u))
     x1 = space.to_physical(jnp.asarray(u + du))
-    # r = (value - model) / uncertainty: r_N1 - r_N2 = (model_N2 - model_N1) / uncertainty
-    return {"resolutions": (prev["model"].get("resolution"), last["model"].get("resolution")),
-            "rows": list(last.get("rows") or []),
-            "prediction_change": [float(c) for c in r1 - r2],
-            "linearised_shift": {n: abs(float(x1[n]) - x_prev[n]) for n in x_prev}}
+    return {n: abs(float(x1[n]) - float(x0[n])) for n in space.free}
+
+
+def extrapolation_check(stages: list, base: AbstractSoil,
+                        bounds: dict | None = None) -> dict | None:
+    """The discretisation uncertainty of a chain whose last stage is an
+    :class:`~calibrate.model.ExtrapolatedModel`, from its answer.
+
+    There the stage's residuals ``r_e`` and those of its coarse model alone ``r_c`` (one coarse
+    run, recorded as ``coarse_residuals`` by :func:`fit_stages`) give the fine model's,
+    ``r_f = (r_e + w r_c) / (1 + w)``, and hence the extrapolation with another assumed order
+    ``p'`` (the model's ``alternative_order``): ``r_e' = r_f + w' (r_f - r_c)``.  How much the fitted constants depend on that
+    assumption is the discretisation uncertainty: one Gauss–Newton step with the stage's
+    Jacobian (in ``u``), ``du = -J⁺ (r_e' - r_e)``.
+
+    Returns ``None`` when the last stage is not such a stage, else::
+
+        {"kind": "extrapolated", "resolutions": (N1, N2), "target_resolution": N or None,
+         "orders": (p, p'), "rows": [label, ...],
+         "prediction_change": [(model_N2 - model_N1) / uncertainty, ...],
+         "order_change": [(extrapolation_p' - extrapolation_p) / uncertainty, ...],
+         "linearised_shift": {name: |dx|},        # from p to p': the discretisation uncertainty
+         "fine_alone_shift": {name: |dx|}}        # from the extrapolation to the fine model alone
+
+    ``fine_alone_shift`` says how far the extrapolation moved the constants from what the
+    finer resolution alone would fit (linearised the same way): what the extrapolation buys.
+    """
+    from .model import richardson_weight
+    from .space import ParameterSpace
+
+    kept = [st for st in stages if not st.get("skipped")]
+    if not kept or kept[-1]["model"].get("name") != "extrapolated":
+        return None
+    last = kept[-1]
+    m = last["model"]
+    r_e, r_c, J = last.get("residuals"), last.get("coarse_residuals"), last.get("jacobian_u")
+    if r_e is None or r_c is None or J is None or len(r_c) != len(r_e):
+        return None
+    r_c, r_e = np.asarray(r_c, dtype=float), np.asarray(r_e, dtype=float)
+    if not (np.all(np.isfinite(r_c)) and np.all(np.isfinite(r_e))):
+        return None
+    n1, n2 = m["coarse"]["resolution"], m["fine"]["resolution"]
+    target, order, w = m.get("target_resolution"), float(m["order"]), float(m["weight"])
+    alternative_order = float(m.get("alternative_order", 2.0 if order < 1.5 else 1.0))
+    w_alt = richardson_weight(n1, n2, alternative_order, target)
+    r_f = (r_e + w * r_c) / (1.0 + w)
+    r_alt = r_f + w_alt * (r_f - r_c)
+    x = {n: float(v) for n, v in last["params"].items()}
+    space = ParameterSpace(tuple(x), base, bounds)
+    u = space.to_unconstrained(x)
+    # r = (value - model) / uncertainty: a model change dF moves r by -dF / uncertainty
+    return {"kind": "extrapolated", "resolutions": (n1, n2), "target_resolution": target,
+            "orders": (order, float(alternative_order)), "rows": list(last.get("rows") or []),
+            "prediction_change": [float(c) for c in r_c - r_f],
+            "order_change": [float(c) for c in r_e - r_alt],
+            "linearised_shift": _linearised_step(J, r_alt - r_e, space, u),
+            "fine_alone_shift": _linearised_step(J, r_f - r_e, space, u)}
+
+
+def _coarse_residuals(tests, stage: Stage, summary: dict, free, base, bounds) -> list | None:
+    """The residuals of an extrapolated stage's coarse model at the stage's answer (one coarse
+    run, usually through the compilation of the coarse stage before it)."""
+    from .fit import _Evaluator
+    from .space import ParameterSpace
+    coarse = getattr(stage.model, "coarse", None)
+    if coarse is None or summary.get("skipped"):
+        return None
+    used = tests.select(stage.model.supported(tests))
+    space = ParameterSpace(tuple(free), base, bounds)
+    u = space.to_unconstrained({n: float(v) for n, v in summary["params"].items()})
+    return [float(v) for v in _Evaluator(used, coarse, space).residuals(u)]
 
 
 #: a constant handed to the next stage starts at least this fraction of its range inside its
@@ -350,13 +431,20 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                   flush=True)
         # only a stage of the same model hands on its Jacobian (a surrogate's sensitivities
         # are not the solver's)
-        previous_J = next((st.get("jacobian_u") for st in reversed(summaries)
-                           if not st.get("skipped")
-                           and st["model"].get("name") == stage.model.name), None)
+        family = getattr(stage.model, "family", stage.model.name)
+        previous = next((st for st in reversed(summaries) if not st.get("skipped")
+                         and st["model"].get("family", st["model"].get("name")) == family),
+                        None)
+        previous_J = previous.get("jacobian_u") if previous else None
+        # its residuals at this stage's start scale the Jacobian to this model's forces
+        previous_r = (previous.get("residuals") if previous is not None
+                      and previous is summaries[-1] and previous.get("params") == current
+                      else None)
         result = fit(tests, stage.model, free=free, start=current or None, base=base,
                      max_iter=stage.max_iter, state_dir=sub, resume=resume_here,
                      progress=progress, jacobian=stage.jacobian,
                      initial_jacobian=previous_J if stage.jacobian == "broyden" else None,
+                     initial_jacobian_residuals=previous_r,
                      **fit_kwargs)
         summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
@@ -371,12 +459,24 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian, **fit_kwargs)
+    last_stage, last_summary = stages[-1], summaries[-1]
+    if getattr(last_stage.model, "coarse", None) is not None and not last_summary.get("skipped") \
+            and "coarse_residuals" not in last_summary:
+        last_summary["coarse_residuals"] = _coarse_residuals(
+            tests, last_stage, last_summary, free, base, fit_kwargs.get("bounds"))
+        if record_path:
+            _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
     shift = discretisation_shift(summaries)
     check = resolution_check(summaries, base, fit_kwargs.get("bounds"))
     disc = None
     if shift is not None:
         lin = check["linearised_shift"] if check else {}
         disc = {n: max(d, lin.get(n, 0.0)) for n, d in shift.items()}
+    extrapolated = extrapolation_check(summaries, base, fit_kwargs.get("bounds"))
+    if extrapolated is not None:
+        # the working model is itself an estimate of a finer resolution: its error is what
+        # the assumed order of convergence decides
+        check, disc = extrapolated, dict(extrapolated["linearised_shift"])
     combined = {}
     for n in final.params:
         s = final.stderr.get(n)

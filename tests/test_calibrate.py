@@ -126,6 +126,12 @@ def test_steps_out_of_the_usable_soils_are_refused_without_an_iteration():
     assert not SandParams().replace(A=r.params["A"]).problems()
     with pytest.raises(ValueError, match="not monotone"):
         SandParams().replace(A=0.99 * r.params["A"])
+    # a refusal costs no run and says nothing of the quadratic model: the damping it needed is
+    # not carried into the next iteration (an accepted step lowers the earned damping)
+    lams = [h["lam"] for h in r.history]
+    for before, h in zip(lams, r.history[1:]):
+        if h.get("refusals") and h["accepted"]:
+            assert h["lam"] <= before * (1 + 1e-12)
 
 
 def test_noise_free_toy_twin_recovers_all_six_tightly():

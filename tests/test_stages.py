@@ -275,6 +275,80 @@ def test_the_linearised_shift_goes_no_further_than_one_lm_step():
     assert resolution_check([prev, dict(last, start={"A": 490.0})], SandParams()) is None
 
 
+def test_richardson_weight():
+    # first order, 4 and 7 cells: to the continuum 4/3, to 16 cells (1/7 - 1/16) / (1/4 - 1/7)
+    assert calibrate.richardson_weight(4, 7) == pytest.approx(4.0 / 3.0)
+    assert calibrate.richardson_weight(4, 7, target=16) == pytest.approx(0.75)
+    assert calibrate.richardson_weight(4, 8, order=2.0) == pytest.approx(1.0 / 3.0)
+    for bad in ((7, 4), (4, 7, 1.0, 6), (4, 7, 0.0)):
+        with pytest.raises(ValueError, match="coarse < fine < target"):
+            calibrate.richardson_weight(*bad)
+    with pytest.raises(TypeError, match="resolution"):
+        calibrate.ExtrapolatedModel(calibrate.AnalyticModel(), Discretised(8))
+
+
+def test_an_extrapolated_stage_removes_a_first_order_error_and_measures_its_order(tmp_path):
+    # data: the model at 16 "cells" (a twin experiment at the data's own resolution); the
+    # extrapolation of 4 and 8 to 16 is exact for this first-order error, so the fit recovers
+    # the truth, where 8 alone is 2.4 % off
+    v = np.array([100.0, 200.0, 300.0, 400.0])
+    y = 500.0 * v * (1.0 + 0.4 / 16) * (1.0 + 0.1 * 0.6 * v / 300.0)
+    tests = TestSet(tuple(Measurement("flat", 0.0, R, float(a), "peak_force", float(b),
+                                      0.01 * float(b), "synthetic") for a, b in zip(v, y)))
+    model = calibrate.ExtrapolatedModel(Discretised(4), Discretised(8), target_resolution=16)
+    assert model.family == "discretised" and model.resolutions == (4, 8)
+    chain = [calibrate.Stage(Discretised(4), max_iter=30),
+             calibrate.Stage(model, max_iter=30, jacobian="broyden")]
+    staged = calibrate.fit_stages(tests, chain, free=("A",), start={"A": 400.0},
+                                  state_dir=str(tmp_path), progress=False, ftol=1e-14,
+                                  xtol=1e-12)
+    assert staged.stages[1]["name"] == "discretised4-8-to-16"
+    assert staged.params["A"] == pytest.approx(500.0, rel=1e-6)
+    assert staged.final.jacobian_kind == "broyden"  # started from the coarse stage's Jacobian
+    check = staged.resolution_check
+    assert check["kind"] == "extrapolated" and check["orders"] == (1.0, 2.0)
+    assert check["resolutions"] == (4, 8) and check["target_resolution"] == 16.0
+    # at the answer (one more coarse run) 8 moves every prediction by (k8 - k4) A v, in units
+    # of the 1 % uncertainty of the data, k16 A v
+    assert len(staged.stages[1]["coarse_residuals"]) == len(tests)
+    np.testing.assert_allclose(check["prediction_change"], 100.0 * (1.05 - 1.1) / 1.025,
+                               rtol=1e-6)
+    # order 2 instead of 1: F = F8 + w2 (F8 - F4), w2 = (8^-2 - 16^-2) / (4^-2 - 8^-2) = 1/4,
+    # i.e. the factor 1.05 - 0.05 / 4 = 1.0375 instead of 1.025: A would fall by 1.2 %
+    k_alt = 1.05 - 0.05 / 4
+    exact_alt = 500.0 * (1.0 - 1.025 / k_alt)
+    assert check["linearised_shift"]["A"] == pytest.approx(exact_alt, rel=0.03)
+    assert staged.discretisation["A"] == check["linearised_shift"]["A"]
+    # the fine model alone would fit A = 500 × 1.025 / 1.05
+    assert check["fine_alone_shift"]["A"] == pytest.approx(500.0 * (1 - 1.025 / 1.05), rel=0.03)
+    assert staged.combined["A"] >= staged.discretisation["A"]
+    out = staged.to_json(tests)
+    assert out["resolution_check"]["kind"] == "extrapolated"
+    from calibrate.report import discretisation_notes
+    notes = "\n".join(discretisation_notes(staged))
+    assert "extrapolated to 16 cells/R assuming order 1" in notes
+    assert "from order 1 to 2" in notes
+
+
+def test_a_coarse_jacobian_is_scaled_to_the_finer_models_forces():
+    # the same relative sensitivities: the coarse Jacobian's rows times F_fine / F_coarse is
+    # the fine model's Jacobian exactly when the error is a factor (here 1 + 0.4 / N)
+    tests = _data()
+    start = {"A": 450.0, "alpha": 0.5}
+    coarse = calibrate.fit(tests, Discretised(4), free=("A", "alpha"), start=start,
+                           max_iter=0, progress=False)
+    exact = calibrate.fit(tests, Discretised(8), free=("A", "alpha"), start=start,
+                          max_iter=0, progress=False)
+    kw = dict(free=("A", "alpha"), start=start, max_iter=0, progress=False, jacobian="broyden",
+              initial_jacobian=coarse.jacobian_u)
+    scaled = calibrate.fit(tests, Discretised(8), initial_jacobian_residuals=coarse.residuals,
+                           **kw)
+    unscaled = calibrate.fit(tests, Discretised(8), **kw)
+    np.testing.assert_allclose(scaled.jacobian_u, exact.jacobian_u, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(unscaled.jacobian_u) / np.asarray(exact.jacobian_u),
+                               1.1 / 1.05, rtol=1e-10)
+
+
 def test_a_chain_resumes_across_stages(tmp_path):
     tests = _data()
     full = calibrate.fit_stages(tests, _chain(), free=("A", "alpha"), start={"A": 400.0},
@@ -351,3 +425,19 @@ def test_the_bundled_mpm_twin_is_labelled_synthetic_and_complete():
                for m in tests)
     assert {(m.nose, m.velocity) for m in tests} == {
         (n, v) for n in ("flat", "hemisphere", "cone") for v in (200.0, 300.0, 400.0)}
+
+
+def test_the_demos_stages():
+    from calibrate.demo import DATA_RESOLUTION, mpm_stages
+    plain = mpm_stages((4, 7))
+    assert [(s.name, s.max_iter) for s in plain] == [("mpm4", 4), ("mpm7", 3)]
+    assert all(s.jacobian == "broyden" and s.model.config_overrides == {"dtype": "float32"}
+               for s in plain)
+    # extrapolated: the coarse stage only takes the Jacobian; the working one extrapolates the
+    # two finest to the data's resolution with the given order
+    ext = mpm_stages((4, 6, 8), extrapolate=True, order=2.0, max_iter=5)
+    assert [(s.name, s.max_iter) for s in ext] == [("mpm4", 5), ("mpm6", 0),
+                                                   ("mpm6-8-to-16", 5)]
+    last = ext[-1].model
+    assert last.resolutions == (6, 8) and last.order == 2.0 and last.alternative_order == 1.0
+    assert last.target_resolution == DATA_RESOLUTION
