@@ -90,13 +90,15 @@ def main():
     for res in (int(c) for c in a.resolutions.split(",")):
         model = calibrate.MPMModel(resolution=res, batch_spread=a.batch_spread)
         key = model.static_key(tests, params)
-        print(f"\n{res} cells/R: time step sized for waves at {key:.0f} m/s")
+        print(f"\n{res} cells/R: time steps sized for waves at "
+              + ", ".join(f"{c:.0f} m/s ({v:.0f} m/s test)" for v, c in key))
         groups = {}
         for m in tests:
             groups.setdefault(m.configuration, set()).add(m.velocity)
         for (nose, half, radius), vs in groups.items():
             for b in model.batches(model.nose(nose, half, radius), vs):
-                cfg = model.config(nose, half, radius, b, wave_speed=key)
+                cfg = model.config(nose, half, radius, b,
+                                   wave_speed=model.batch_wave_speed(key, b))
                 lay = layout(cfg)
                 print(f"  {nose:10s} {', '.join(f'{v:.0f}' for v in b):>13} m/s: "
                       f"{cfg.duration * 1e6:5.0f} µs, {lay.n_out * lay.steps_per_output} steps, "

@@ -258,8 +258,9 @@ class MPMModel(Model):
     128 s for ``jacfwd`` over three constants, three runs 8.5 s and 57 s; compilation
     6-18 s either way.  A larger spread (fewer compilations) pays on an accelerator.
 
-    The time step follows the trial constants: it is sized for the fastest wave the trial soil
-    carries (:func:`jaxpen.analytic.max_wave_speed` at the batch's fastest body), rounded up
+    The time step follows the trial constants and each test's own velocity: it is sized for
+    the fastest wave the trial soil carries (:func:`jaxpen.analytic.max_wave_speed` at the
+    batch's fastest body, not the test set's), rounded up
     to the next level of a geometric ladder (ratio ``wave_speed_ratio``).  Constants that stay
     on one level share one compilation; a fit that moves to stiffer sand moves up the ladder
     (a recompilation) instead of stepping past the CFL limit.  The level depends only on the
@@ -345,9 +346,24 @@ class MPMModel(Model):
         return float(1000.0 * self.wave_speed_ratio ** k)
 
     def static_key(self, tests: TestSet, params: AbstractSoil):
-        """The time-step level of every batch for these (concrete) constants."""
-        v_max = max(m.velocity for m in tests)
-        return self.wave_speed_level(v_max, params)
+        """The time-step level of every test velocity for these (concrete) constants:
+        ``((velocity, level), ...)`` (m/s), each batch then sized for its fastest member.
+
+        Each test gets the step its own velocity needs, as it would run on its own (and as
+        ``scripts/make_twin_data.py`` made the twin data).  A step sized for the fastest test
+        of the set instead would run a 200 m/s test with the step of a 400 m/s one, and at 4
+        cells per radius that changes its forces by 10-15 % (the penalty contact's stiffness
+        follows the step)."""
+        velocities = sorted({float(m.velocity) for m in tests})
+        return tuple((v, self.wave_speed_level(v, params)) for v in velocities)
+
+    @staticmethod
+    def batch_wave_speed(key, velocities):
+        """The wave speed (m/s) a batch is sized for: its fastest member's level in ``key``
+        (``None``: the paper's sand; a number: that speed for every batch)."""
+        if key is None or isinstance(key, (int, float)):
+            return key
+        return max(dict(key)[float(v)] for v in velocities)
 
     def config(self, nose_kind, half_angle, radius, velocities, wave_speed=None):
         """The static ``SimConfig`` for one nose and a batch of velocities (m/s); the time
@@ -369,7 +385,8 @@ class MPMModel(Model):
         nose_kind, half_angle, radius = config
         nose = self.nose(nose_kind, half_angle, radius)
         width = self.filter_width
-        batches = [(vs, self.config(nose_kind, half_angle, radius, vs, wave_speed=key))
+        batches = [(vs, self.config(nose_kind, half_angle, radius, vs,
+                                    wave_speed=self.batch_wave_speed(key, vs)))
                    for vs in self.batches(nose, velocities)]
         unique = np.concatenate([vs for vs, _ in batches])
         inverse = np.array([int(np.flatnonzero(unique == v)[0]) for v in velocities])

@@ -59,6 +59,16 @@ def test_time_step_follows_the_trial_constants():
     assert c_stiff <= level_stiff
     # nearby constants share a level (one compilation)
     assert model.wave_speed_level(400.0, SandParams(A=501.0)) == level_soft
+    # each test is sized for its own velocity, not the set's fastest: a 200 m/s test keeps the
+    # longer step it would have on its own
+    tests = TestSet(tuple(Measurement("flat", 0.0, R, v, "peak_force", 1.0, 1.0, "x")
+                          for v in (200.0, 400.0)))
+    key = model.static_key(tests, soft)
+    assert key == ((200.0, model.wave_speed_level(200.0, soft)), (400.0, level_soft))
+    assert key[0][1] < level_soft
+    assert model.batch_wave_speed(key, np.array([200.0])) == key[0][1]
+    assert model.batch_wave_speed(key, np.array([400.0, 200.0])) == level_soft
+    assert model.batch_wave_speed(1234.0, np.array([200.0])) == 1234.0
     dt = {c: layout(model.config("flat", 0.0, R, np.array([400.0]), wave_speed=c)).dt
           for c in (level_soft, level_stiff)}
     assert dt[level_stiff] < dt[level_soft]
