@@ -11,6 +11,9 @@ Public API::
     staged = calibrate.fit_stages(tests, stages, free=("A", "B", "alpha"),
                                   state_dir="out/fit")     # resumable, stage by stage
     staged.final.stderr, staged.discretisation              # the two uncertainties
+    # or a working stage of two resolutions Richardson-extrapolated to the continuum
+    calibrate.ExtrapolatedModel(calibrate.MPMModel(resolution=4),
+                                calibrate.MPMModel(resolution=7), order=2.0)
     calibrate.write_report(staged.final, tests, "out/fit", staged=staged)
 
     result = calibrate.fit(tests, model="analytic", free=("M", "n", "A", "B", "G", "alpha"),

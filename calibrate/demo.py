@@ -26,10 +26,12 @@ Richardson-extrapolated to the 16 cells per radius the data were made at
 (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), after a coarse stage that
 only takes the Jacobian.  At the true constants that model is five times closer to the data
 than 7 cells per radius alone (chi^2 65 against 311), because the hemisphere's and the cone's
-forces converge at order 2 between 4 and 7 cells per radius.  The flat nose's do not, and
-within the demo's budget the extrapolated fit does not end nearer the truth than the plain one
-(benchmarks/README.md), so it is not the default.  Its discretisation uncertainty is how far the
-fitted constants move if the order were 1 instead (docs/calibration.md).
+forces converge at order 2 between 4 and 7 cells per radius.  The flat nose's do not (4-16 %
+high at order 2), so the extrapolated model's optimum lies away from the truth (A 309 m/s,
+chi^2 59 against 65 at the truth; all three constants 2.3-4.2 combined uncertainties off, the
+plain chain's 0.45-3.4: benchmarks/README.md), and it is not the default.  Its discretisation
+uncertainty is how far the fitted constants move if the order were 1 instead
+(docs/calibration.md).
 
 The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
 within 4e-4; docs/calibration.md); the fit itself is float64.

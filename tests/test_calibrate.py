@@ -232,6 +232,24 @@ def test_mpm_model_in_float32_predicts_what_float64_does():
     assert not np.array_equal(out["float32"], out["float64"])  # it did run in float32
 
 
+def test_an_extrapolated_mpm_model_combines_its_two_runs():
+    # each test at its own velocity's step, through the static key of both resolutions
+    rows = tuple(Measurement("flat", 0.0, 0.01, v, "peak_force", 1.0, 1.0, "grid")
+                 for v in (200.0, 300.0))
+    tests, space = TestSet(rows), ParameterSpace(("A",))
+    u = jnp.asarray(space.to_unconstrained(SandParams()))
+    coarse, fine = (calibrate.make_model("mpm", resolution=c, max_duration=20e-6)
+                    for c in (2, 3))
+    ext = calibrate.ExtrapolatedModel(coarse, fine, order=1.0, target_resolution=6)
+    f = {}
+    for name, model in (("coarse", coarse), ("fine", fine), ("ext", ext)):
+        key = model.static_key(tests, SandParams())
+        f[name] = 1.0 - np.asarray(_compiled(tests, model, space, key)[2](u))
+    w = (1 / 3 - 1 / 6) / (1 / 2 - 1 / 3)
+    assert ext.weight == pytest.approx(w)
+    np.testing.assert_allclose(f["ext"], f["fine"] + w * (f["fine"] - f["coarse"]), rtol=1e-12)
+    assert not np.allclose(f["fine"], f["coarse"], rtol=1e-3)
+
 def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     model = calibrate.make_model("mpm", resolution=2, max_duration=40e-6)
     rows = tuple(Measurement("flat", 0.0, 0.01, v, q, 1.0, 1.0, "grid")
