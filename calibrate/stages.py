@@ -30,6 +30,11 @@ there it gives how many data uncertainties the resolution moves each prediction,
 linearised shift of the constants (one Gauss–Newton step).  The discretisation uncertainty is
 the larger of the two shifts.
 
+A chain whose last stage is an :class:`~calibrate.model.ExtrapolatedModel` (two resolutions
+Richardson-extrapolated to a finer one) has no such pair: its discretisation uncertainty is how
+much its answer depends on the assumed order of convergence (:func:`extrapolation_check`, one
+more coarse run at the answer).
+
 Every stage saves its state in its own folder ``<state_dir>/stage<k>-<model>`` after every
 iteration, and ``<state_dir>/stages.json`` records the finished stages: ``resume=True`` skips
 those and continues the interrupted one where it stopped.
@@ -102,7 +107,10 @@ class StagedFit:
             the same model at different resolutions (``None`` with only one such stage).
         combined: ``{name: sqrt(stderr² + discretisation²)}``.
         resolution_check: :func:`resolution_check` of the chain (how far the finer resolution
-            moves every prediction, and the linearised shift), or ``None``.
+            moves every prediction, and the linearised shift; ``"kind": "resolutions"``), or
+            for an extrapolated last stage :func:`extrapolation_check` (``"kind":
+            "extrapolated"``; its ``linearised_shift`` is then the discretisation
+            uncertainty), or ``None``.
         extrapolated: ``{name: x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)}``, the first-order
             Richardson value of each constant from the same two stages (``None`` without them,
             or when the models carry no ``resolution``).
