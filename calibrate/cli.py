@@ -34,6 +34,9 @@ from jaxpen.problems import NOSES
 
 __all__ = ["main", "parse_args"]
 
+#: MPM cells per radius of the stages when ``--resolution`` is not given
+DEFAULT_RESOLUTIONS = (4, 6)
+
 
 def _parser():
     num = validation.arg_number
@@ -182,7 +185,7 @@ def _option_problems(args):
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
     if args.model == "mpm" and args.extrapolate is not None:
-        res = args.resolution or (4, 6)
+        res = args.resolution or DEFAULT_RESOLUTIONS
         if len(res) < 2:
             problems.append(f"--extrapolate needs two resolutions at least (got --resolution "
                             f"{res[0]}); give e.g. --resolution 4,7")
@@ -278,7 +281,7 @@ def main(argv=None) -> int:
     try:
         if args.model == "mpm":
             from .stages import Stage, fit_stages
-            resolutions = args.resolution or (4, 6)
+            resolutions = args.resolution or DEFAULT_RESOLUTIONS
             precision = {"dtype": args.dtype} if args.dtype else {}
             models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6,
                                  **precision) for c in resolutions]

@@ -223,14 +223,15 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             J0 = np.asarray(initial_jacobian, dtype=float) if initial_jacobian is not None else None
             if J0 is not None and J0.shape != (len(used), len(space.free)):
                 J0 = None
-            if J0 is not None and initial_jacobian_residuals is not None:
-                r_old = np.asarray(initial_jacobian_residuals, dtype=float)
-                J0 = J0 if r_old.shape != (len(used),) else (J0, r_old)
+        r_old = None
+        if J0 is not None and initial_jacobian_residuals is not None:
+            r_old = np.asarray(initial_jacobian_residuals, dtype=float)
+            r_old = r_old if r_old.shape == (len(used),) else None
         state = runner(optimizer, u0, trial, ev, max_iter, state_path, saved, fingerprint,
                        reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
                        gtol=gtol, start_values={n: float(v) for n, v in
                                                 space.to_physical(jnp.asarray(u0)).items()},
-                       broyden=jacobian == "broyden", J0=J0)
+                       broyden=jacobian == "broyden", J0=J0, J0_residuals=r_old)
     finally:
         reporter.close()
     u = np.asarray(state["u"], dtype=float)
@@ -304,7 +305,8 @@ _MAX_REFUSALS = 30
 
 
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
-            ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None, **__):
+            ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None,
+            J0_residuals=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
@@ -327,14 +329,12 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     if broyden and "J" in state:
         r, J = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
     elif broyden and J0 is not None:
-        r = ev.residuals(u)
-        J = J0
-        if isinstance(J0, tuple):  # (J, residuals of its model at u): scale by F_new / F_old
-            J, r_old = J0
+        r, J = ev.residuals(u), J0
+        if J0_residuals is not None:  # J0's model's residuals at u: scale by F_new / F_old
             y, s = np.asarray(ev.tests.values), np.asarray(ev.tests.uncertainties)
-            ratio = (y - s * r) / (y - s * r_old)
+            ratio = (y - s * r) / (y - s * J0_residuals)
             ok = np.isfinite(ratio) & (ratio > 0)
-            J = J * np.where(ok, ratio, 1.0)[:, None]
+            J = J0 * np.where(ok, ratio, 1.0)[:, None]
     else:
         r, J = ev.residuals_and_jacobian(u)
     if broyden:

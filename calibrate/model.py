@@ -352,8 +352,8 @@ class MPMModel(Model):
         Each test gets the step its own velocity needs, as it would run on its own (and as
         ``scripts/make_twin_data.py`` made the twin data).  A step sized for the fastest test
         of the set instead would run a 200 m/s test with the step of a 400 m/s one, and at 4
-        cells per radius that changes its forces by 10-15 % (the penalty contact's stiffness
-        follows the step)."""
+        cells per radius that changes its forces by 10-15 % (the coarse forces are not converged
+        in the time step, probably through the penalty contact, whose stiffness follows it)."""
         velocities = sorted({float(m.velocity) for m in tests})
         return tuple((v, self.wave_speed_level(v, params)) for v in velocities)
 
@@ -413,7 +413,6 @@ class MPMModel(Model):
         return fn
 
 
-
 def richardson_weight(coarse: float, fine: float, order: float = 1.0,
                       target: float | None = None) -> float:
     """The weight ``w`` of the Richardson estimate ``F_target = F_fine + w (F_fine - F_coarse)``
@@ -438,12 +437,12 @@ class ExtrapolatedModel(Model):
     run adds a fifth to the fine one's cost), and the extrapolation is differentiable like
     the runs.
 
-    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 7-85 %
+    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 6-84 %
     above those at 16 cells per radius, and a fit through a single resolution moves the
-    constants to absorb that bias (the demo's A: 203 m/s against a true 500 at 7 cells per
+    constants to absorb that bias (the demo's A: 216 m/s against a true 500 at 7 cells per
     radius).  The bias shrinks with the resolution in a regular way for the hemisphere and the
-    cone (close to first order from 5 cells per radius on; faster between 4 and 5), less so
-    for the flat nose, whose forces converge unevenly (benchmarks/README.md).  The order is
+    cone (at about order 2 between 4 and 7 cells per radius), not for the flat nose, whose
+    forces converge unevenly (benchmarks/README.md).  The order is
     an assumption: :func:`calibrate.stages.extrapolation_check` measures how much the fitted
     constants depend on it (``order`` against ``alternative_order``), and that is their
     discretisation uncertainty.
@@ -475,10 +474,9 @@ class ExtrapolatedModel(Model):
         self.alternative_order = float(alternative_order if alternative_order is not None
                                        else (2.0 if self.order < 1.5 else 1.0))
         self.target_resolution = None if target_resolution is None else float(target_resolution)
-        self.weight = richardson_weight(coarse.resolution, fine.resolution, self.order,
-                                        self.target_resolution)
-        richardson_weight(coarse.resolution, fine.resolution, self.alternative_order,
-                          self.target_resolution)  # refused now, not after the fit
+        self.weight, self.alternative_weight = (
+            richardson_weight(coarse.resolution, fine.resolution, p, self.target_resolution)
+            for p in (self.order, self.alternative_order))
         self.soil_models = fine.soil_models
 
     @property
@@ -487,14 +485,16 @@ class ExtrapolatedModel(Model):
 
     @property
     def label(self) -> str:
+        """``"mpm4-7-to-16"`` (``...-to-inf``: the continuum): the stage's name and folder."""
         target = "inf" if self.target_resolution is None else f"{self.target_resolution:g}"
-        return f"{self.family}{self.coarse.resolution},{self.fine.resolution}->{target}"
+        return f"{self.family}{self.coarse.resolution}-{self.fine.resolution}-to-{target}"
 
     def describe(self):
         return {"name": self.name, "family": self.family, "coarse": self.coarse.describe(),
                 "fine": self.fine.describe(), "order": self.order,
                 "alternative_order": self.alternative_order,
-                "target_resolution": self.target_resolution, "weight": self.weight}
+                "target_resolution": self.target_resolution, "weight": self.weight,
+                "alternative_weight": self.alternative_weight}
 
     def unsupported(self, m):
         return self.coarse.unsupported(m) or self.fine.unsupported(m)

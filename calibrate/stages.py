@@ -82,7 +82,7 @@ class Stage:
     def name(self) -> str:
         label = getattr(self.model, "label", None)
         if label is not None:
-            return label.replace("->", "-to-").replace(",", "-")
+            return label
         res = getattr(self.model, "resolution", None)
         return self.model.name + (f"{res}" if res is not None else "")
 
@@ -286,8 +286,8 @@ def extrapolation_check(stages: list, base: AbstractSoil,
     There the stage's residuals ``r_e`` and those of its coarse model alone ``r_c`` (one coarse
     run, recorded as ``coarse_residuals`` by :func:`fit_stages`) give the fine model's,
     ``r_f = (r_e + w r_c) / (1 + w)``, and hence the extrapolation with another assumed order
-    ``p'`` (the model's ``alternative_order``): ``r_e' = r_f + w' (r_f - r_c)``.  How much the fitted constants depend on that
-    assumption is the discretisation uncertainty: one Gauss–Newton step with the stage's
+    ``p'`` (the model's ``alternative_order``, weight ``alternative_weight``):
+    ``r_e' = r_f + w' (r_f - r_c)``.  How much the fitted constants depend on that assumption is the discretisation uncertainty: one Gauss–Newton step with the stage's
     Jacobian (in ``u``), ``du = -J⁺ (r_e' - r_e)``.
 
     Returns ``None`` when the last stage is not such a stage, else::
@@ -302,7 +302,6 @@ def extrapolation_check(stages: list, base: AbstractSoil,
     ``fine_alone_shift`` says how far the extrapolation moved the constants from what the
     finer resolution alone would fit (linearised the same way): what the extrapolation buys.
     """
-    from .model import richardson_weight
     from .space import ParameterSpace
 
     kept = [st for st in stages if not st.get("skipped")]
@@ -317,17 +316,17 @@ def extrapolation_check(stages: list, base: AbstractSoil,
     if not (np.all(np.isfinite(r_c)) and np.all(np.isfinite(r_e))):
         return None
     n1, n2 = m["coarse"]["resolution"], m["fine"]["resolution"]
-    target, order, w = m.get("target_resolution"), float(m["order"]), float(m["weight"])
-    alternative_order = float(m.get("alternative_order", 2.0 if order < 1.5 else 1.0))
-    w_alt = richardson_weight(n1, n2, alternative_order, target)
+    w, w_alt = float(m["weight"]), float(m["alternative_weight"])
     r_f = (r_e + w * r_c) / (1.0 + w)
     r_alt = r_f + w_alt * (r_f - r_c)
     x = {n: float(v) for n, v in last["params"].items()}
     space = ParameterSpace(tuple(x), base, bounds)
     u = space.to_unconstrained(x)
     # r = (value - model) / uncertainty: a model change dF moves r by -dF / uncertainty
-    return {"kind": "extrapolated", "resolutions": (n1, n2), "target_resolution": target,
-            "orders": (order, float(alternative_order)), "rows": list(last.get("rows") or []),
+    return {"kind": "extrapolated", "resolutions": (n1, n2),
+            "target_resolution": m.get("target_resolution"),
+            "orders": (float(m["order"]), float(m["alternative_order"])),
+            "rows": list(last.get("rows") or []),
             "prediction_change": [float(c) for c in r_c - r_f],
             "order_change": [float(c) for c in r_e - r_alt],
             "linearised_shift": _linearised_step(J, r_alt - r_e, space, u),
@@ -467,13 +466,13 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian, **fit_kwargs)
-    last_stage, last_summary = stages[-1], summaries[-1]
-    if getattr(last_stage.model, "coarse", None) is not None and not last_summary.get("skipped") \
-            and "coarse_residuals" not in last_summary:
-        last_summary["coarse_residuals"] = _coarse_residuals(
-            tests, last_stage, last_summary, free, base, fit_kwargs.get("bounds"))
-        if record_path:
-            _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
+    if "coarse_residuals" not in summaries[-1]:
+        coarse_r = _coarse_residuals(tests, stages[-1], summaries[-1], free, base,
+                                     fit_kwargs.get("bounds"))
+        if coarse_r is not None:
+            summaries[-1]["coarse_residuals"] = coarse_r
+            if record_path:
+                _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
     shift = discretisation_shift(summaries)
     check = resolution_check(summaries, base, fit_kwargs.get("bounds"))
     disc = None
