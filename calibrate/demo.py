@@ -16,22 +16,20 @@ five-constant Jacobian at 4 cells per radius alone takes about six minutes on 2 
 start 30 % off, three stages each start from the previous answer (:mod:`calibrate.stages`):
 
 1. the analytic surrogate (seconds), on the rows it can predict;
-2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, then Broyden
-   updates, four iterations at most;
-3. the MPM model at 7 cells per radius from the coarse stage's Jacobian, scaled to its forces
-   and Broyden-updated, three iterations at most.
+2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, nothing more;
+3. the working stage: the runs at 4 and 7 cells per radius Richardson-extrapolated to the 16
+   cells per radius the data were made at (:class:`calibrate.ExtrapolatedModel`, order
+   ``--order``, default 2), from the coarse stage's Jacobian scaled to its forces and
+   Broyden-updated, three iterations at most.
 
-``--extrapolate`` makes the working stage fit the runs at 4 and 7 cells per radius
-Richardson-extrapolated to the 16 cells per radius the data were made at
-(:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), after a coarse stage that
-only takes the Jacobian.  At the true constants that model is five times closer to the data
-than 7 cells per radius alone (chi^2 65 against 311), because the hemisphere's and the cone's
-forces converge at order 2 between 4 and 7 cells per radius.  The flat nose's do not (4-16 %
-high at order 2), so the extrapolated model's optimum lies away from the truth (A 309 m/s,
-chi^2 59 against 65 at the truth; all three constants 2.3-4.2 combined uncertainties off, the
-plain chain's 0.45-3.4: benchmarks/README.md), and it is not the default.  Its discretisation
-uncertainty is how far the fitted constants move if the order were 1 instead
-(docs/calibration.md).
+Why extrapolated: at the true constants the extrapolated model is four times closer to the data
+than 7 cells per radius alone (chi^2 78 against 306), because the hemisphere's and the cone's
+forces converge at about order 2 between 4 and 7 cells per radius.  The flat nose's peaks do
+not (its forces stay 3-15 % high at order 2), so the model's optimum still lies away from the
+truth in A (benchmarks/README.md).  Its discretisation uncertainty is how far the fitted
+constants move if the order were 1 instead (docs/calibration.md).  ``--no-extrapolate`` runs the
+plain chain instead: 4 cells per radius (four iterations), then 7 cells per radius alone, whose
+discretisation uncertainty is the shift between the two.
 
 The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
 within 4e-4; docs/calibration.md); the fit itself is float64.
@@ -181,12 +179,13 @@ def main(argv=None) -> int:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),
                    help="precision of the MPM runs (default float32: 1.5 x faster, forces as "
                         "float64's to 4e-4; the fit itself is float64 either way)")
-    p.add_argument("--extrapolate", action="store_true",
+    p.add_argument("--extrapolate", action=argparse.BooleanOptionalAction, default=True,
                    help="the working stage fits the two finest resolutions Richardson-"
-                        "extrapolated to the data's resolution (16 cells/R) instead of the "
-                        "finest alone; the coarse stage then only takes the Jacobian")
+                        "extrapolated to the data's resolution (16 cells/R), the coarse stage "
+                        "only taking the Jacobian (default); --no-extrapolate: the finest alone, "
+                        "after a fitted coarse stage")
     p.add_argument("--order", type=float, default=DEMO_ORDER,
-                   help="with --extrapolate: the assumed order of convergence (default 2: the "
+                   help="the extrapolation's assumed order of convergence (default 2: the "
                         "hemisphere's and cone's between 4 and 7 cells/R; the discretisation "
                         "uncertainty is the answer's dependence on it against order 1)")
     p.add_argument("--out", default=os.path.join("out", "demo_calibration"))

@@ -266,6 +266,22 @@ class MPMModel(Model):
     (a recompilation) instead of stepping past the CFL limit.  The level depends only on the
     constants, so an interrupted fit resumes to the same numbers.
 
+    The step is ``cfl`` (default 0.5) of that limit, exactly: the output interval is the whole
+    number of steps closest to 1 µs, instead of the step being rounded down to a divisor of
+    1 µs (333 instead of 384 ns at 4 cells per radius and 200 m/s).  The longer the step, the
+    closer the coarse forces are to converged: every step's particle-to-grid-to-particle
+    transfer smooths the velocity field a little, a numerical viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the
+    quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
+    PIC transfers from 259 to 575 kN between 500 and 125 ns; the contact, the soil's
+    hysteresis and the artificial viscosity are not the cause (``benchmarks/README.md``).  At
+    ``cfl`` 0.7 the nine demo tests at the truth are half as far from the data (χ² 1205
+    against 2292 at 4 cells per radius, 193 against 352 at 7).  It is not the default because
+    the trial soil's bound does not hold: a flat nose's impact shock overshoots (2.2 × the 1D
+    shock stress at 7 cells per radius, 400 m/s, the 4 cells per radius answer's constants),
+    the soil keeps the density it reached, and its relief waves then take the CFL number to
+    1.6 × ``cfl`` (1.3 × for the paper's sand at 16 cells per radius).  At ``cfl`` 0.7 the
+    demo's 7 cells per radius stage went unstable at the 4 cells per radius answer.
+
     Peak forces use the filter width ``filter_width`` (s), which must match the measuring bar.
 
     Args:
@@ -276,6 +292,8 @@ class MPMModel(Model):
         batch_spread: largest ratio of durations within one vmapped batch (default 1: one
             run per velocity).
         wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
+        cfl: the step as a fraction of the CFL limit of the level, in (0, 1] (default 0.5,
+            as ``SimConfig``'s).
         config_overrides: extra ``SimConfig`` fields, e.g. ``container_radius``, or
             ``dtype="float32"``: the runs in single precision, 1.5 x faster on 2 CPU cores
             (the demo's nine tests: 31 s against 45-53 s at 6 cells per radius, 10.2 s
@@ -290,23 +308,28 @@ class MPMModel(Model):
 
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
                  max_duration: float = 400e-6, batch_spread: float = 1.0,
-                 wave_speed_ratio: float = 1.15, **config_overrides):
+                 wave_speed_ratio: float = 1.15, cfl: float = 0.5, **config_overrides):
         from jaxpen import signals
         if not batch_spread >= 1.0:
             raise ValueError(f"batch_spread = {batch_spread!r} must be >= 1")
         if not wave_speed_ratio > 1.0:
             raise ValueError(f"wave_speed_ratio = {wave_speed_ratio!r} must be > 1")
+        if not 0.0 < cfl <= 1.0:
+            raise ValueError(f"cfl = {cfl!r} must lie in (0, 1]: the step as a fraction of the "
+                             "CFL limit (0.5 is the default)")
         self.resolution = int(resolution)
         self.filter_width = signals.DEFAULT_FILTER_WIDTH if filter_width is None else filter_width
         self.max_duration = float(max_duration)
         self.batch_spread = float(batch_spread)
         self.wave_speed_ratio = float(wave_speed_ratio)
+        self.cfl = float(cfl)
         self.config_overrides = dict(config_overrides)
 
     def describe(self):
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
+                "cfl": self.cfl,
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
@@ -353,7 +376,7 @@ class MPMModel(Model):
         ``scripts/make_twin_data.py`` made the twin data).  A step sized for the fastest test
         of the set instead would run a 200 m/s test with the step of a 400 m/s one, and at 4
         cells per radius that changes its forces by 10-15 % (the coarse forces are not converged
-        in the time step, probably through the penalty contact, whose stiffness follows it)."""
+        in the time step: each step's transfer smooths the velocity field)."""
         velocities = sorted({float(m.velocity) for m in tests})
         return tuple((v, self.wave_speed_level(v, params)) for v in velocities)
 
@@ -369,15 +392,22 @@ class MPMModel(Model):
         """The static ``SimConfig`` for one nose and a batch of velocities (m/s); the time
         step is sized for ``wave_speed`` (m/s; ``None``: the paper's sand)."""
         import jaxpen
+        from jaxpen.config import cfl_time_step
         nose = self.nose(nose_kind, half_angle, radius)
         duration = self.duration(nose, float(np.min(velocities)))
         v_max = float(np.max(velocities))
         h = radius / self.resolution
         kw = dict(nose=nose, drive=jaxpen.ConstantVelocity(), cells_per_radius=self.resolution,
-                  duration=duration, max_velocity=v_max, wave_speed=wave_speed,
+                  duration=duration, max_velocity=v_max, wave_speed=wave_speed, cfl=self.cfl,
                   soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h))
         kw.update(self.config_overrides)
-        return jaxpen.SimConfig(**kw)
+        config = jaxpen.SimConfig(**kw)
+        if "output_interval" in self.config_overrides or config.dt is not None:
+            return config
+        # The step at the limit itself: the output interval a whole number of steps, the one
+        # closest to SimConfig's 1 µs (a record still sampled finer than the 2 µs filter).
+        dt = cfl_time_step(config)
+        return jaxpen.SimConfig(**{**kw, "output_interval": max(1, round(1e-6 / dt)) * dt})
 
     def _group_predictor(self, config, quantities, velocities, key=None):
         import jaxpen

@@ -61,7 +61,13 @@ def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITI
     if rel_uncertainty is None:
         rel_uncertainty = noise if noise > 0 else 0.04
     params = SandParams() if params is None else params
-    model = make_model(model_name, resolution=resolution if model_name == "mpm" else None)
+    # The bundled twin.csv was made with the step rounded down to a divisor of the 1 µs output
+    # interval (before the MPM model stepped at its exact fraction of the CFL limit); keeping
+    # that rule keeps the file reproducible.  At 16 cells per radius the rule matters little: a
+    # step 1.8 x longer moves the forces by at most 3.6 %, within the data's 4 % uncertainty.
+    extra = {"output_interval": 1e-6} if model_name == "mpm" else {}
+    model = make_model(model_name, resolution=resolution if model_name == "mpm" else None,
+                       **extra)
     rows = [m for m in (conditions(MPM_VELOCITIES, MPM_TESTS) if model_name == "mpm" else
                         conditions(velocities)) if model.unsupported(m) is None]
     clean = np.asarray(model.predictor(TestSet(tuple(rows)))(params))

@@ -84,6 +84,32 @@ def test_time_step_follows_the_trial_constants():
     assert not bool(res.unstable.any())
 
 
+
+def test_time_step_is_the_stated_fraction_of_the_cfl_limit():
+    """The MPM model steps at ``cfl`` of its level's CFL limit exactly (the record sampled at
+    the whole number of steps closest to 1 µs), not at a divisor of 1 µs below it: every
+    step's transfer smooths the velocity field, so fewer steps are both cheaper and closer to
+    converged (benchmarks/README.md)."""
+    from jaxpen.config import cfl_time_step
+    for cfl in (0.7, 0.45):
+        model = calibrate.MPMModel(resolution=4, cfl=cfl)
+        assert model.describe()["cfl"] == cfl
+        for v in (200.0, 400.0):
+            c = model.wave_speed_level(v, SandParams())
+            cfg = model.config("flat", 0.0, R, np.array([v]), wave_speed=c)
+            lay = layout(cfg)
+            limit = R / 4 / (c + v)  # h / (c + V)
+            assert lay.dt == pytest.approx(cfl * limit, rel=1e-12)
+            assert cfg.output_interval == pytest.approx(lay.steps_per_output * lay.dt, rel=1e-12)
+            assert abs(cfg.output_interval - 1e-6) <= 0.5 * lay.dt + 1e-15
+            assert lay.dt == pytest.approx(cfl_time_step(cfg), rel=1e-12)
+    # an explicit output interval is kept (and the step rounded down to fit it, as SimConfig does)
+    cfg = calibrate.MPMModel(resolution=4, output_interval=1e-6).config("flat", 0.0, R, np.array([200.0]))
+    assert cfg.output_interval == 1e-6
+    for bad in (0.0, 1.2):
+        with pytest.raises(ValueError, match="cfl"):
+            calibrate.MPMModel(resolution=4, cfl=bad)
+
 def eqx_replace(cfg, **kw):
     import dataclasses
     return dataclasses.replace(cfg, **kw)
