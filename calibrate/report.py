@@ -63,14 +63,14 @@ def discretisation_notes(staged) -> list[str]:
     fit stopped on the edge of the usable soils (empty for a single-resolution chain)."""
     if staged is None or staged.discretisation is None:
         return []
-    from .stages import _finest_pair
+    from .stages import finest_resolutions
     free = list(staged.final.free)
     check = staged.resolution_check
     if check and check.get("kind") == "extrapolated":
         return _extrapolation_notes(staged, check, free)
     lines = []
     lin = check["linearised_shift"] if check else {}
-    n1, n2 = (st["model"].get("resolution") for st in _finest_pair(staged.stages))
+    n1, n2 = finest_resolutions(staged.stages)
     lines.append(f"discr. err: the model's own error, from {n1} and {n2} cells/R: the larger of "
                  "the shift of the fitted values ("
                  + ", ".join(f"{n} {_fmt(staged.shift.get(n), 2)}" for n in free)

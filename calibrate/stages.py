@@ -190,6 +190,13 @@ def _finest_pair(stages: list):
     return None if pair is None else (stages[pair[0]], stages[pair[1]])
 
 
+def finest_resolutions(stages: list) -> tuple | None:
+    """The resolutions (cells per radius) of the two finest stages of a chain's records, as
+    :func:`discretisation_shift` compares them, or ``None`` for a single-resolution chain."""
+    pair = _finest_pair(stages)
+    return None if pair is None else tuple(st["model"].get("resolution") for st in pair)
+
+
 def discretisation_shift(stages: list) -> dict | None:
     """``{name: |x_last - x_prev|}`` over the two finest resolutions of the chain, else
     ``None``."""
