@@ -272,15 +272,16 @@ class MPMModel(Model):
     closer the coarse forces are to converged: every step's particle-to-grid-to-particle
     transfer smooths the velocity field a little, a numerical viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the
     quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
-    PIC transfers from 259 to 575 kN between 500 and 125 ns; the contact, the soil's
+    PIC transfers from 260 to 575 kN between 500 and 125 ns; the contact, the soil's
     hysteresis and the artificial viscosity are not the cause (``benchmarks/README.md``).  At
     ``cfl`` 0.7 the nine demo tests at the truth are half as far from the data (χ² 1205
     against 2292 at 4 cells per radius, 193 against 352 at 7).  It is not the default because
     the trial soil's bound does not hold: a flat nose's impact shock overshoots (2.2 × the 1D
     shock stress at 7 cells per radius, 400 m/s, the 4 cells per radius answer's constants),
     the soil keeps the density it reached, and its relief waves then take the CFL number to
-    1.6 × ``cfl`` (1.3 × for the paper's sand at 16 cells per radius).  At ``cfl`` 0.7 the
-    demo's 7 cells per radius stage went unstable at the 4 cells per radius answer.
+    1.6 × ``cfl`` (1.8 × at 16 cells per radius; 1.1-1.5 × for the paper's sand at 7-16).  At
+    ``cfl`` 0.7 the demo's 7 cells per radius stage went unstable at the 4 cells per radius
+    answer.  At 0.5 the worst measured case reaches 0.91: stable, with little margin.
 
     Peak forces use the filter width ``filter_width`` (s), which must match the measuring bar.
 

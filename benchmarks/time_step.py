@@ -1,0 +1,165 @@
+"""How the resolved forces depend on the time step, and what limits the step (not a test).
+
+The seventh session's study (``benchmarks/README.md``), four parts:
+
+* ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
+  (``calibrate.MPMModel``), at three steps, with one part of the scheme switched at a time:
+  contact (fixed spring frequency, node band), artificial viscosity, density rate, transfer
+  (PIC/FLIP, pure PIC), soil (almost no strength or shear modulus, no hysteresis).  What grows
+  with the number of steps is the particle–grid transfer's smoothing.
+* ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).
+* ``cfl``: the largest CFL number a flat nose at 400 m/s reaches, as a multiple of the step's
+  ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
+  piston shock) does not hold, and by how much.
+* ``early``: the first 16 µs of the flat nose at 200 m/s at 4-16 cells per radius: when the
+  filtered peak occurs, and whether the face is relieved from its edge.
+
+float32 runs (the calibration's precision), the paper's sand unless said, no friction; the
+stability check of ``jaxpen.simulate`` is bypassed where a step beyond the static bound is the
+point of the study (the run's own largest CFL number is reported instead).
+
+    .venv/bin/python benchmarks/time_step.py                 # all parts (about 6 minutes)
+    .venv/bin/python benchmarks/time_step.py --parts parts,cfl
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import calibrate
+import jaxpen
+from jaxpen import analytic, signals, soil
+from jaxpen.config import layout
+from jaxpen.simulation import _simulate
+
+R = 0.01
+PAPER = jaxpen.SandParams()
+
+
+class LoadingBothWays(jaxpen.SandParams):
+    """The paper's sand without hysteresis: the loading curve on unloading too (a study device:
+    the pressure is clamped at the initial density in tension)."""
+
+    def compress(self, rho, history):
+        p, slope = soil._loading(jnp.maximum(rho, self.rho0 * (1 + 1e-6)), self)
+        return p, slope, history
+
+
+def _run(cfg, params, velocity):
+    """The run without ``simulate``'s checks (a step beyond the static bound is allowed)."""
+    p32 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, cfg.dtype), params)
+    return _simulate(cfg, p32, jnp.asarray(velocity, cfg.dtype), jnp.asarray(0.0, cfg.dtype),
+                     jnp.zeros((), jnp.int32), False)
+
+
+def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
+    model = calibrate.MPMModel(resolution=resolution, dtype="float32")
+    cfg = model.config(nose, 30.0 if nose == "cone" else 0.0, R, np.array([velocity]),
+                       wave_speed=model.wave_speed_level(velocity, params))
+    fields = {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}
+    fields.update(overrides)
+    return jaxpen.SimConfig(**fields), model.filter_width
+
+
+def _forces(cfg, params, velocity, width):
+    res = _run(cfg, params, velocity)
+    return (float(signals.peak_force(res, width=width)) / 1e3,
+            float(signals.quasi_steady_force(res, width=width)) / 1e3,
+            float(np.max(res.max_cfl)))
+
+
+def part_parts():
+    print("\nflat nose, 200 m/s, 4 cells/R: peak / quasi-steady force (kN) at each step "
+          "(1 µs / k, output interval 1 µs)")
+    variants = [
+        ("default", {}, PAPER, (4, 6, 13)),
+        ("penalty at a fixed spring frequency", "omega", PAPER, (4, 6, 13)),
+        ("node-band contact", dict(contact=jaxpen.NodeBandContact()), PAPER,
+         (4, 6, 13)),
+        ("no artificial viscosity", dict(viscosity_linear=0.0, viscosity_quadratic=0.0), PAPER,
+         (4, 6, 13)),
+        ("per-particle density rate", dict(volumetric="particle"), PAPER,
+         (4, 6, 13)),
+        ("PIC/FLIP 0.95", dict(apic=False), PAPER, (4, 6, 13)),
+        ("alpha = 0.05", {}, PAPER.replace(alpha=0.05), (4, 13)),
+        ("G = 1 MPa", {}, PAPER.replace(G=1e6), (4, 13)),
+        ("no hysteresis", {}, LoadingBothWays(), (2, 8)),
+        ("pure PIC", dict(apic=False, flip=0.0), PAPER, (2, 8)),
+    ]
+    for label, overrides, params, steps in variants:
+        cells = []
+        for k in steps:
+            dt = 1e-6 / k
+            kw = dict(dt=dt, output_interval=1e-6, cfl=1.0)
+            if overrides == "omega":  # the spring frequency of the 250 ns step at every step
+                kw["contact"] = jaxpen.ParticlePenalty(stiffness=0.5 * dt / 250e-9)
+            else:
+                kw.update(overrides)
+            cfg, width = _model_config(4, "flat", 200.0, **kw)
+            peak, qs, _ = _forces(cfg, params, 200.0, width)
+            cells.append(f"{layout(cfg).dt * 1e9:5.0f} ns: {peak:6.1f} / {qs:6.1f}")
+        print(f"  {label:38s} " + "   ".join(cells), flush=True)
+
+
+def part_long():
+    print("\nthe same at longer steps (output interval 3 µs): step, peak, quasi-steady, max CFL")
+    for k in (9, 6, 5, 4):
+        cfg, width = _model_config(4, "flat", 200.0, dt=3e-6 / k, output_interval=3e-6, cfl=1.0)
+        peak, qs, cfl = _forces(cfg, PAPER, 200.0, width)
+        print(f"  {3e-6 / k * 1e9:5.0f} ns   {peak:6.1f} kN   {qs:6.1f} kN   {cfl:.2f}", flush=True)
+
+
+def part_cfl():
+    print("\nlargest CFL number / the step's cfl, flat nose at 400 m/s (calibration model, cfl 0.5)")
+    soft = PAPER.replace(n=1.668, A=221.1, alpha=0.3823)  # the demo's 4 cells/R answer, once
+    for name, params, resolutions in (("paper's sand", PAPER, (4, 7, 16)),
+                                      ("n 1.668, A 221.1, alpha 0.382", soft, (4, 7, 16))):
+        for n in resolutions:
+            cfg, _ = _model_config(n, "flat", 400.0, params=params)
+            t0 = time.perf_counter()
+            res = _run(cfg, params, 400.0)
+            mc = np.asarray(res.max_cfl)
+            print(f"  {name:30s} {n:2d} cells/R: {mc.max() / cfg.cfl:.2f} "
+                  f"(bound {analytic.max_wave_speed(400.0, params):.0f} m/s; "
+                  f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def part_early():
+    force_1d = float(analytic.piston_shock(200.0, PAPER).stress) * np.pi * R**2
+    print(f"\nfirst 16 µs, flat nose at 200 m/s, as multiples of the 1D piston force "
+          f"{force_1d / 1e3:.1f} kN")
+    for n in (4, 7, 10, 16):
+        cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=n, duration=16e-6,
+                               output_interval=0.25e-6, soil_depth=0.03, container_radius=0.03,
+                               max_velocity=200.0, dtype="float32")
+        res = _run(cfg, PAPER, 200.0)
+        t, f = np.asarray(res.t), np.asarray(res.force) / force_1d
+        ff = np.asarray(signals.filtered(res, signals.DEFAULT_FILTER_WIDTH)) / force_1d
+        mean = lambda a, b: f[(t > a) & (t <= b)].mean()  # noqa: E731
+        print(f"  {n:2d} cells/R: filtered peak {ff.max():.3f} at {t[np.argmax(ff)] * 1e6:5.2f} µs;"
+              f" mean 1-3 µs {mean(1e-6, 3e-6):.3f}, 3-5 {mean(3e-6, 5e-6):.3f}, "
+              f"5-8 {mean(5e-6, 8e-6):.3f}, 8-12 {mean(8e-6, 12e-6):.3f}; "
+              f"first 1 µs {f[t <= 1e-6].mean():.2f}", flush=True)
+
+
+PARTS = {"parts": part_parts, "long": part_long, "cfl": part_cfl, "early": part_early}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--parts", default=",".join(PARTS),
+                    help=f"comma-separated, of {', '.join(PARTS)} (default all)")
+    args = ap.parse_args(argv)
+    for name in args.parts.split(","):
+        if name not in PARTS:
+            ap.error(f"unknown part {name!r}; use {', '.join(PARTS)}")
+        PARTS[name]()
+
+
+if __name__ == "__main__":
+    main()
