@@ -468,12 +468,14 @@ class ExtrapolatedModel(Model):
     run adds a fifth to the fine one's cost), and the extrapolation is differentiable like
     the runs.
 
-    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 6-84 %
+    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 6-80 %
     above those at 16 cells per radius, and a fit through a single resolution moves the
-    constants to absorb that bias (the demo's A: 216 m/s against a true 500 at 7 cells per
+    constants to absorb that bias (the demo's A: 202 m/s against a true 500 at 7 cells per
     radius).  The bias shrinks with the resolution in a regular way for the hemisphere and the
     cone (at about order 2 between 4 and 7 cells per radius), not for the flat nose, whose
-    forces converge unevenly (benchmarks/README.md).  The order is
+    forces converge unevenly: at 4 cells per radius its face is never relieved from the edge
+    within the peak's time, so its coarse and fine peaks are different events
+    (benchmarks/README.md).  The order is
     an assumption: :func:`calibrate.stages.extrapolation_check` measures how much the fitted
     constants depend on it (``order`` against ``alternative_order``), and that is their
     discretisation uncertainty.
