@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 import jaxpen  # noqa: E402
 from jaxpen import analytic, problems, signals  # noqa: E402
 from jaxpen.convergence import observed_order, richardson  # noqa: E402
+from jaxpen.bodies import rounded_flat_nose  # noqa: E402
 from jaxpen.simulation import _simulate  # noqa: E402
 
 PARAMS = jaxpen.SandParams()
@@ -70,7 +71,8 @@ def _run(cfg, velocity, friction=0.0):
     """Compile, then run once; returns (Result, compile s, run wall s, run CPU s)."""
     dtype = np.float64
     args = (cfg, jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, dtype), PARAMS),
-            jax.numpy.asarray(velocity, dtype), jax.numpy.asarray(friction, dtype))
+            jax.numpy.asarray(velocity, dtype), jax.numpy.asarray(friction, dtype),
+            jax.numpy.zeros((), jax.numpy.int32))  # the progress meter's ticket (none)
     cfg.validate(velocity)
     t0 = time.perf_counter()
     compiled = _simulate.lower(*args, False).compile()
@@ -81,10 +83,7 @@ def _run(cfg, velocity, friction=0.0):
 
 def filleted_flat(radius, fillet):
     """A flat nose whose edge is rounded by a quarter circle of radius ``fillet`` (m)."""
-    th = np.linspace(0.0, np.pi / 2, 9)[1:]
-    z = np.concatenate([[0.0], fillet * (1 - np.cos(th))])
-    r = np.concatenate([[radius - fillet], radius - fillet + fillet * np.sin(th)])
-    return jaxpen.Profile(z, r)
+    return rounded_flat_nose(radius, fillet)
 
 
 def _cases(cells, overrides):

@@ -283,6 +283,21 @@ class MPMModel(Model):
     ``cfl`` 0.7 the demo's 7 cells per radius stage went unstable at the 4 cells per radius
     answer.  At 0.5 the worst measured case reaches 0.91: stable, with little margin.
 
+    A flat nose's edge is rounded by a quarter circle of ``flat_edge_fillet`` (default 0.5)
+    grid cells, :func:`jaxpen.bodies.rounded_flat_nose`.  The fillet shrinks with the cell, so
+    the limit is the sharp nose; what it changes is how the coarse runs get there.  With the
+    sharp edge, at 4 cells per radius the face is never relieved from its edge within the peak's
+    time (the soil dragged through the grid confines it like a wider piston), the peak is a later
+    event than at 16 cells per radius, and the forces converge irregularly (the order from 4 and
+    7 to 16 cells per radius 0.2-0.4 for the peaks).  With half a cell, the demo's nine tests at
+    the truth, extrapolated from 4 and 7 to 16 cells per radius at order 2, lie within 4 % of the
+    sharp-edged 16 cells per radius values (χ² against the data 16 instead of 78; the flat rows
+    were 3-15 % high).  One cell over-corrects (5-11 % low).  The fraction was chosen from these
+    two tries against the twin's flat rows.  Independently of the twin (flat nose, 276 m/s, 4-16
+    cells per radius), the fillet lowers the error at every resolution and keeps the limit: the
+    first-order extrapolations from 12 and 16 cells per radius are 52.6 and 120.3 kN
+    (quasi-steady, peak) with it, 49.8 and 120.0 kN without (``benchmarks/README.md``).
+
     Peak forces use the filter width ``filter_width`` (s), which must match the measuring bar.
 
     Args:
@@ -295,6 +310,8 @@ class MPMModel(Model):
         wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
         cfl: the step as a fraction of the CFL limit of the level, in (0, 1] (default 0.5,
             as ``SimConfig``'s).
+        flat_edge_fillet: radius of the quarter circle that rounds a flat nose's edge, in grid
+            cells (default 0.5; 0: the sharp edge).
         config_overrides: extra ``SimConfig`` fields, e.g. ``container_radius``, or
             ``dtype="float32"``: the runs in single precision, 1.5 x faster on 2 CPU cores
             (the demo's nine tests: 31 s against 45-53 s at 6 cells per radius, 10.2 s
@@ -309,7 +326,8 @@ class MPMModel(Model):
 
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
                  max_duration: float = 400e-6, batch_spread: float = 1.0,
-                 wave_speed_ratio: float = 1.15, cfl: float = 0.5, **config_overrides):
+                 wave_speed_ratio: float = 1.15, cfl: float = 0.5,
+                 flat_edge_fillet: float = 0.5, **config_overrides):
         from jaxpen import signals
         if not batch_spread >= 1.0:
             raise ValueError(f"batch_spread = {batch_spread!r} must be >= 1")
@@ -324,22 +342,30 @@ class MPMModel(Model):
         self.batch_spread = float(batch_spread)
         self.wave_speed_ratio = float(wave_speed_ratio)
         self.cfl = float(cfl)
+        if not 0.0 <= flat_edge_fillet < resolution:
+            raise ValueError(f"flat_edge_fillet = {flat_edge_fillet!r} cells must lie in "
+                             f"[0, resolution = {resolution}): the edge's radius in grid cells "
+                             "(0: the sharp edge)")
+        self.flat_edge_fillet = float(flat_edge_fillet)
         self.config_overrides = dict(config_overrides)
 
     def describe(self):
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
-                "cfl": self.cfl,
+                "cfl": self.cfl, "flat_edge_fillet_cells": self.flat_edge_fillet,
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
         return None
 
-    @staticmethod
-    def nose(nose_kind, half_angle, radius):
-        """The :mod:`jaxpen` nose of a test configuration."""
+    def nose(self, nose_kind, half_angle, radius):
+        """The :mod:`jaxpen` nose of a test configuration: a flat nose with its edge rounded
+        by ``flat_edge_fillet`` cells."""
+        from jaxpen.bodies import rounded_flat_nose
         from jaxpen.problems import make_nose
+        if nose_kind == "flat" and self.flat_edge_fillet > 0:
+            return rounded_flat_nose(radius, self.flat_edge_fillet * radius / self.resolution)
         return make_nose(nose_kind, radius, half_angle)
 
     def duration(self, nose, velocity: float) -> float:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ._util import safe_sqrt as _safe_sqrt
 
-__all__ = ["AbstractNose", "FlatNose", "Hemisphere", "Cone", "Ogive", "Profile"]
+__all__ = ["AbstractNose", "FlatNose", "Hemisphere", "Cone", "Ogive", "Profile", "rounded_flat_nose"]
 
 # The cylinder behind the head is a segment this many radii long (a stand-in for infinity).
 _TAIL_RADII = 1.0e3
@@ -346,3 +346,22 @@ class Profile(_PolylineNose):
         if rs[0] > 0:
             zs, rs = np.insert(zs, 0, 0.0), np.insert(rs, 0, 0.0)
         return rs, -zs
+
+
+def rounded_flat_nose(radius: float, fillet: float, segments: int = 8) -> "AbstractNose":
+    """A flat-ended cylinder whose edge is rounded by a quarter circle of radius ``fillet`` (m),
+    as a :class:`Profile` of ``segments`` chords; ``fillet = 0`` gives the sharp
+    :class:`FlatNose`.
+
+    A resolution-tied fillet (a fraction of a cell) regularises the corner at the grid scale and
+    vanishes with it, so the limit is the sharp nose (``calibrate.MPMModel`` uses half a cell).
+    """
+    radius = _positive("radius", radius)
+    if not 0.0 <= fillet < radius:
+        raise ValueError(f"fillet = {fillet!r} m must lie in [0, radius = {radius!r} m)")
+    if fillet == 0.0:
+        return FlatNose(radius)
+    th = np.linspace(0.0, np.pi / 2, int(segments) + 1)[1:]
+    z = np.concatenate([[0.0], fillet * (1 - np.cos(th))])
+    r = np.concatenate([[radius - fillet], radius - fillet + fillet * np.sin(th)])
+    return Profile(z, r)

@@ -65,7 +65,8 @@ def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITI
     # interval (before the MPM model stepped at its exact fraction of the CFL limit); keeping
     # that rule keeps the file reproducible.  At 16 cells per radius the rule matters little: a
     # step 1.8 x longer moves the forces by at most 3.6 %, within the data's 4 % uncertainty.
-    extra = {"output_interval": 1e-6} if model_name == "mpm" else {}
+    # Likewise its flat nose has the sharp edge (the fit's model rounds it by half a cell).
+    extra = {"output_interval": 1e-6, "flat_edge_fillet": 0.0} if model_name == "mpm" else {}
     model = make_model(model_name, resolution=resolution if model_name == "mpm" else None,
                        **extra)
     rows = [m for m in (conditions(MPM_VELOCITIES, MPM_TESTS) if model_name == "mpm" else

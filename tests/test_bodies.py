@@ -66,3 +66,40 @@ def test_hashable_and_validated():
         jaxpen.FlatNose(-1.0)
     with pytest.raises(ValueError, match="mass"):
         jaxpen.FreeFlight(0.0)
+
+
+def test_rounded_flat_nose():
+    """A quarter-circle fillet of the flat edge: the SDF is the distance to the rounded
+    profile (exact on the face, at the fillet's centre line, and beside the cylinder), and a
+    zero fillet is the sharp FlatNose."""
+    from jaxpen.bodies import rounded_flat_nose
+    R, a = 0.01, 0.002
+    nose = rounded_flat_nose(R, a)
+    assert nose.radius == R and nose.length == pytest.approx(a)
+    assert isinstance(rounded_flat_nose(R, 0.0), jaxpen.FlatNose)
+    phi = lambda r, z: float(nose.sdf_and_normal(jnp.asarray(r), jnp.asarray(z))[0])  # noqa: E731
+    # (zeta = z - tip: the soil ahead of the face at zeta > 0, the body behind it at zeta < 0)
+    assert phi(0.003, 0.001) == pytest.approx(0.001, abs=1e-9)  # ahead of the flat part
+    assert phi(0.012, -0.005) == pytest.approx(0.002, abs=1e-9)  # beside the cylinder
+    # on the 45° line through the fillet's centre (R - a, -a): the arc is a away from the centre
+    # (8 chords: within a (1 - cos(pi/16)) of it)
+    c = np.array([R - a, -a])
+    p = c + 2 * a * np.array([np.sqrt(0.5), np.sqrt(0.5)])
+    assert phi(*p) == pytest.approx(a, abs=a * (1 - np.cos(np.pi / 16)) + 1e-12)
+    for bad in (-1e-4, R):
+        with pytest.raises(ValueError, match="fillet"):
+            rounded_flat_nose(R, bad)
+
+
+def test_the_calibration_model_rounds_the_flat_edge_by_half_a_cell():
+    import calibrate
+    from jaxpen.bodies import Profile
+    model = calibrate.MPMModel(resolution=4)
+    nose = model.nose("flat", 0.0, 0.01)
+    assert isinstance(nose, Profile) and nose.length == pytest.approx(0.5 * 0.01 / 4)
+    assert model.describe()["flat_edge_fillet_cells"] == 0.5
+    assert isinstance(calibrate.MPMModel(resolution=4, flat_edge_fillet=0).nose("flat", 0.0, 0.01),
+                      jaxpen.FlatNose)
+    assert isinstance(model.nose("hemisphere", 0.0, 0.01), jaxpen.Hemisphere)
+    with pytest.raises(ValueError, match="flat_edge_fillet"):
+        calibrate.MPMModel(resolution=4, flat_edge_fillet=-1)
