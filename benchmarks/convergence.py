@@ -81,15 +81,10 @@ def _run(cfg, velocity, friction=0.0):
     return res, t1 - t0, time.perf_counter() - t1, time.process_time() - c1
 
 
-def filleted_flat(radius, fillet):
-    """A flat nose whose edge is rounded by a quarter circle of radius ``fillet`` (m)."""
-    return rounded_flat_nose(radius, fillet)
-
-
 def _cases(cells, overrides):
     ov = dict(overrides)
     fillet = ov.pop("corner_fillet", 0.0) * R / cells
-    flat_nose = filleted_flat(R, fillet) if fillet > 0 else "flat"
+    flat_nose = rounded_flat_nose(R, fillet)  # the sharp FlatNose at zero
     flat = problems.inverse_experiment(flat_nose, cells_per_radius=cells, **ov)
     hemi = problems.inverse_experiment("hemisphere", cells_per_radius=cells, **ov)
     cone = problems.constant_rate("cone", half_angle_deg=30.0, cells_per_radius=cells, **ov)

@@ -3,7 +3,7 @@
 The seventh session's study (``benchmarks/README.md``), four parts:
 
 * ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
-  (``calibrate.MPMModel``), at three steps, with one part of the scheme switched at a time:
+  (``calibrate.MPMModel``, with the sharp flat edge of the study), at three steps, with one part of the scheme switched at a time:
   contact (fixed spring frequency, node band), artificial viscosity, density rate, transfer
   (PIC/FLIP, pure PIC), soil (almost no strength or shear modulus, no hysteresis).  What grows
   with the number of steps is the particle–grid transfer's smoothing.
@@ -25,6 +25,7 @@ point of the study (the run's own largest CFL number is reported instead).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -58,12 +59,11 @@ def _run(cfg, params, velocity):
 
 
 def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
-    model = calibrate.MPMModel(resolution=resolution, dtype="float32")
+    # the sharp flat edge the study was made with (the model's default now rounds it)
+    model = calibrate.MPMModel(resolution=resolution, dtype="float32", flat_edge_fillet=0.0)
     cfg = model.config(nose, 30.0 if nose == "cone" else 0.0, R, np.array([velocity]),
                        wave_speed=model.wave_speed_level(velocity, params))
-    fields = {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}
-    fields.update(overrides)
-    return jaxpen.SimConfig(**fields), model.filter_width
+    return dataclasses.replace(cfg, **overrides), model.filter_width
 
 
 def _forces(cfg, params, velocity, width):

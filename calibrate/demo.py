@@ -26,8 +26,9 @@ Why extrapolated: the forces converge at about order 2 between 4 and 7 cells per
 flat nose's too now that the model rounds its edge by half a cell (calibrate.MPMModel).  At the
 true constants the extrapolated model is as close to the data as the 16 cells per radius runs
 that made them (chi^2 16 against 8.6; 7 cells per radius alone: 127), and the demo recovers
-n and alpha within their uncertainty and A 1.1 combined uncertainties low (benchmarks/README.md).  Its discretisation uncertainty is how far the fitted
-constants move if the order were 1 instead (docs/calibration.md).  ``--no-extrapolate`` runs the
+n and alpha within their uncertainty and A 1.1 combined uncertainties low
+(benchmarks/README.md).  Its discretisation uncertainty is how far the fitted constants move if
+the order were 1 instead (docs/calibration.md).  ``--no-extrapolate`` runs the
 plain chain instead: 4 cells per radius (four iterations), then 7 cells per radius alone, whose
 discretisation uncertainty is the shift between the two.
 

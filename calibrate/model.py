@@ -268,10 +268,10 @@ class MPMModel(Model):
 
     The step is ``cfl`` (default 0.5) of that limit, exactly: the output interval is the whole
     number of steps closest to 1 µs, instead of the step being rounded down to a divisor of
-    1 µs (333 instead of 384 ns at 4 cells per radius and 200 m/s).  The longer the step, the
-    closer the coarse forces are to converged: every step's particle-to-grid-to-particle
-    transfer smooths the velocity field a little, a numerical viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the
-    quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
+    1 µs (at 4 cells per radius and 200 m/s: 384 ns, where the rounding gave 333).  The longer
+    the step, the closer the coarse forces are to converged: every step's
+    particle-to-grid-to-particle transfer smooths the velocity field a little, a numerical
+    viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
     PIC transfers from 260 to 575 kN between 500 and 125 ns; the contact, the soil's
     hysteresis and the artificial viscosity are not the cause (``benchmarks/README.md``).  At
     ``cfl`` 0.7 the nine demo tests at the truth are half as far from the data (χ² 1205
@@ -364,7 +364,7 @@ class MPMModel(Model):
         by ``flat_edge_fillet`` cells."""
         from jaxpen.bodies import rounded_flat_nose
         from jaxpen.problems import make_nose
-        if nose_kind == "flat" and self.flat_edge_fillet > 0:
+        if nose_kind == "flat":  # (a zero fillet gives the sharp FlatNose)
             return rounded_flat_nose(radius, self.flat_edge_fillet * radius / self.resolution)
         return make_nose(nose_kind, radius, half_angle)
 
