@@ -66,11 +66,12 @@ def _parser():
                         "instead of the finest alone (model mpm only)")
     p.add_argument("--order", type=num(0, 10, lo_open=True),
                    help="assumed order of convergence of --extrapolate (default 1)")
-    p.add_argument("--jacobian", choices=("exact", "broyden"),
+    p.add_argument("--jacobian", choices=("exact", "broyden", "difference"),
                    help="MPM stages: jacfwd at every accepted point (exact, default), or one at "
                         "the start / inherited from the coarser stage and Broyden-updated "
                         "(broyden: an iteration costs one forward run; approximate standard "
-                        "errors) (model mpm only)")
+                        "errors), or Broyden-updated from forward differences at each stage's "
+                        "start (difference: one forward run per constant) (model mpm only)")
     p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
                    help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
     p.add_argument("--dtype", choices=("float64", "float32"),
@@ -194,8 +195,9 @@ def _option_problems(args):
                             f"resolution {res[-1]}; give a larger N, or inf")
     if args.order is not None and args.extrapolate is None:
         problems.append("--order applies to --extrapolate only; drop it or give --extrapolate")
-    if args.jacobian == "broyden" and args.optimizer != "lm":
-        problems.append(f"--jacobian broyden needs --optimizer lm (got {args.optimizer})")
+    if args.jacobian in ("broyden", "difference") and args.optimizer != "lm":
+        problems.append(f"--jacobian {args.jacobian} needs --optimizer lm (got "
+                        f"{args.optimizer})")
     if args.learning_rate is not None and args.optimizer != "adam":
         problems.append(f"--learning-rate applies to --optimizer adam only (got "
                         f"{args.optimizer}); drop it")

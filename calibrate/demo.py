@@ -83,22 +83,28 @@ def soil_summary(params: SandParams) -> None:
 
 def mpm_stages(resolutions, dtype="float32", extrapolate=False, order=DEMO_ORDER,
                max_iter=None) -> list:
-    """The demo's MPM stages, coarse to fine (``max_iter``: the budget of every stage that
-    fits; default 4, and 3 for the last)."""
+    """The demo's MPM stages, coarse to fine (``max_iter``: the budget of every stage; default
+    4, and 3 for the last of a plain chain, 5 for an extrapolated one)."""
     import calibrate
     mpm = [calibrate.MPMModel(resolution=c, dtype=dtype) for c in resolutions]
-    models, budget = list(mpm), [4] * (len(mpm) - 1) + [3]
     if extrapolate and len(mpm) >= 2:
-        # The working stage: the two finest resolutions extrapolated to the data's own.  The
-        # coarse stage before it only takes the Jacobian (jacfwd) the working stage starts
-        # from: fitted on its own it would pull the constants to its biased optimum (A about
-        # 160 m/s), which the working stage would first have to undo.
-        models[-1] = calibrate.ExtrapolatedModel(mpm[-2], mpm[-1], order=order,
-                                                 target_resolution=DATA_RESOLUTION)
-        budget = [4] * (len(mpm) - 2) + [0, 3]
-    budget = [max_iter if max_iter is not None and b else b for b in budget]
-    return [calibrate.Stage(m, max_iter=n_it, jacobian="broyden")
-            for m, n_it in zip(models, budget)]
+        # The working stage: the two finest resolutions extrapolated to the data's own, from a
+        # forward-difference Jacobian of the coarser one at its start (one coarse run per
+        # constant), scaled to the extrapolated forces, then Broyden-updated.  The coarser
+        # resolutions, if any, are fitted first.  (jacfwd at 4 cells per radius gave as good a
+        # first step, and cost 184 s against about 50 s with compilation.)
+        working = calibrate.ExtrapolatedModel(mpm[-2], mpm[-1], order=order,
+                                              target_resolution=DATA_RESOLUTION)
+        budget = [4] * (len(mpm) - 2) + [5]
+        kinds = ["broyden"] * (len(mpm) - 2) + ["difference"]
+        models = mpm[:-2] + [working]
+    else:
+        models, budget = list(mpm), [4] * (len(mpm) - 1) + [3]
+        kinds = ["broyden"] * len(mpm)
+    budget = [max_iter if max_iter is not None else b for b in budget]
+    return [calibrate.Stage(m, max_iter=n_it, jacobian=kind,
+                            jacobian_model=m.coarse if kind == "difference" else None)
+            for m, n_it, kind in zip(models, budget, kinds)]
 
 
 def mpm_demo(a) -> int:
@@ -122,11 +128,12 @@ def mpm_demo(a) -> int:
           "more weakly and held to keep the demo short")
     if a.extrapolate and len(a.resolutions) >= 2:
         n1, n2 = a.resolutions[-2:]
-        print("Stages: analytic surrogate; MPM at " + " and ".join(
-            f"{c} cells/R" for c in a.resolutions[:-1]) + f" (at {n1}: the Jacobian only); then "
-            f"MPM at {n1} and {n2} cells/R extrapolated to {DATA_RESOLUTION} cells/R, the "
-            f"resolution of the data, assuming order {a.order:g} ({a.dtype} runs); each from "
-            "the previous answer; start 30 % off the truth\n")
+        coarse = "".join(f"MPM at {c} cells/R; " for c in a.resolutions[:-2])
+        print(f"Stages: analytic surrogate; {coarse}then MPM at {n1} and {n2} cells/R "
+              f"extrapolated to {DATA_RESOLUTION} cells/R, the resolution of the data, assuming "
+              f"order {a.order:g} ({a.dtype} runs; its Jacobian by forward differences at its "
+              "start, then Broyden updates); each from the previous answer; start 30 % off the "
+              "truth\n")
     else:
         print("Stages: analytic surrogate, then MPM at "
               + " and ".join(f"{c} cells/R" for c in a.resolutions)

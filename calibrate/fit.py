@@ -36,7 +36,7 @@ from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
 
 from .data import TestSet
-from .model import Model, make_model
+from .model import NO_COVER, Model, make_model
 
 from .space import DEFAULT_FREE, TRANSFORMS, ParameterSpace
 from .state import (_RESTART, OPTAX_FILE, STATE_FILE, StateFileError, StateMismatch,
@@ -61,21 +61,33 @@ def residual_function(tests: TestSet, model: Model, space: ParameterSpace, key=N
 
 
 _COMPILED: dict = {}
+_KEYS: dict = {}  # per (data, model, free constants): the static keys compiled, latest first
+
+
+def _identity(tests, model, space) -> str:
+    return json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
+                       space.describe(), repr(space.base)], default=str)
 
 
 def _compiled(tests, model, space, key=None):
     """Jitted residual and (residual, Jacobian) functions, cached per (data, model, free
     constants, static key) so that a resumed or repeated fit in the same process does not
     recompile."""
-    cache_key = json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
-                            space.describe(), repr(space.base), repr(key)], default=str)
+    cache_key = json.dumps([_identity(tests, model, space), repr(key)])
     if cache_key not in _COMPILED:
         if len(_COMPILED) > 8:
             _COMPILED.clear()
+            _KEYS.clear()
         residuals, predict = residual_function(tests, model, space, key)
         _COMPILED[cache_key] = (residuals, predict, jax.jit(residuals),
                                 jax.jit(lambda u: (residuals(u), jax.jacfwd(residuals)(u))))
     return _COMPILED[cache_key]
+
+
+def _model_label(model) -> str:
+    label = getattr(model, "label", None)
+    res = getattr(model, "resolution", None)
+    return label or model.name + (f" at {res} cells/R" if res is not None else "")
 
 
 class _Evaluator:
@@ -86,10 +98,27 @@ class _Evaluator:
     def __init__(self, tests, model, space):
         self.tests, self.model, self.space = tests, model, space
         self._last = None  # (u, r, J) of the latest Jacobian evaluation
+        # the static keys compiled so far for this data, model and space, latest first: shared
+        # by every evaluator in the process (a chain's later check reuses a fit's compilation)
+        self._keys: list = _KEYS.setdefault(_identity(tests, model, space), [])
 
-    def _functions(self, u):
+    def _key(self, u):
+        return self.model.static_key(self.tests, self.space.to_params(jnp.asarray(u)))
+
+    def _functions(self, u, key=None):
         u = jnp.asarray(u)
-        key = self.model.static_key(self.tests, self.space.to_params(u))
+        key = self._key(u) if key is None else key
+        # a compilation that covers this key predicts the same (MPM: a higher time-step level
+        # only runs the record longer): reuse it rather than compile again; a new one is made
+        # with headroom and covers every earlier one, so that the next trials reuse it
+        for known in self._keys:
+            if self.model.covering_key([known, key]) == known:
+                key = known
+                break
+        else:
+            wider = self.model.covering_key([self.model.headroom_key(key)] + self._keys)
+            key = key if wider is NO_COVER else wider
+            self._keys.insert(0, key)
         return _compiled(self.tests, self.model, self.space, key), u
 
     def traceable_residuals(self, u):
@@ -109,6 +138,28 @@ class _Evaluator:
         (_, _, _, jac_jit), u = self._functions(u_np)
         r, J = (np.asarray(a) for a in jac_jit(u))
         self._last = (u_np.copy(), r, J)
+        return r, J
+
+    def residuals_and_difference_jacobian(self, u, step: float):
+        """Residuals at ``u`` and their forward-difference Jacobian, ``(J)_ij = (r_i(u + step
+        e_j) - r_i(u)) / step`` (a step away from the usable soils' edge is taken backwards):
+        one forward evaluation per constant, all through one compilation that covers every
+        point.  A secant over a finite ``step`` (in ``u``, log / logit units) smooths over
+        the particle method's roughness in the constants, which a local derivative sees."""
+        u = np.asarray(u, dtype=float)
+        points, steps = [], []
+        for j in range(len(u)):
+            h = step if not self.soil_problems(u + step * np.eye(len(u))[j]) else -step
+            points.append(u + h * np.eye(len(u))[j])
+            steps.append(h)
+        keys = [self._key(p) for p in [u] + points]
+        key = self.model.covering_key(keys)
+        (_, _, res_jit, _), _ = self._functions(u, None if key is NO_COVER else key)
+        r = np.asarray(res_jit(jnp.asarray(u)))
+        J = np.empty((len(r), len(u)))
+        for j, (p, h) in enumerate(zip(points, steps)):
+            fn = res_jit if key is not NO_COVER else self._functions(p)[0][2]
+            J[:, j] = (np.asarray(fn(jnp.asarray(p))) - r) / h
         return r, J
 
     def soil_problems(self, u) -> list[str]:
@@ -132,7 +183,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
         skip_unsupported: bool = True, bounds: dict | None = None,
         callback: Callable | None = None, jacobian: str = "exact",
-        initial_jacobian=None, initial_jacobian_residuals=None) -> FitResult:
+        initial_jacobian=None, initial_jacobian_residuals=None,
+        difference_model: Model | None = None) -> FitResult:
     """Fit the free soil constants to a test set.
 
     Args:
@@ -166,6 +218,12 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             Broyden's rank-one secant update from every trial step, so that an iteration costs
             one forward evaluation; the statistical errors then come from that updated
             Jacobian (an approximation: said so in :attr:`FitResult.jacobian_kind`).
+            ``"difference"``: the same, from a forward-difference Jacobian at the start, in
+            steps of :data:`DIFFERENCE_STEP` in ``u``, of ``difference_model`` (default this
+            model) scaled row by row to this model's forces as ``initial_jacobian_residuals``
+            scale an inherited one: one forward run per free constant (of a coarse model
+            a fifth of a 7 cells per radius run), where ``jacfwd`` costs 2-4 runs per
+            constant and a compilation of its own.
         initial_jacobian: ``(rows, free)`` Jacobian of the residuals in ``u`` for
             ``jacobian="broyden"``; ignored when its shape does not match.
         initial_jacobian_residuals: the residuals of the model ``initial_jacobian`` belongs
@@ -173,13 +231,18 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             this model's prediction to that model's there (the same relative sensitivities):
             a coarse resolution's Jacobian is as much too large as its forces, and unscaled it
             would shorten every step by that ratio until Broyden's updates caught up.
+        difference_model: the model whose forward differences start a ``"difference"`` fit
+            (a cheaper one predicting the same rows: an extrapolated model's coarse
+            resolution, say); ``None``: the fitted model itself.
     """
     t_start = time.perf_counter()
     model = make_model(model) if isinstance(model, str) else model
     if optimizer not in ("lm", "adam", "lbfgs"):
         raise ValueError(f"unknown optimizer {optimizer!r}; use lm, adam or lbfgs")
-    if jacobian not in ("exact", "broyden") or (jacobian == "broyden" and optimizer != "lm"):
-        raise ValueError(f"jacobian={jacobian!r}: use 'exact', or 'broyden' with optimizer lm")
+    if jacobian not in ("exact", "broyden", "difference") or (jacobian != "exact"
+                                                             and optimizer != "lm"):
+        raise ValueError(f"jacobian={jacobian!r}: use 'exact', or 'broyden' or 'difference' "
+                         "with optimizer lm")
     mask = model.supported(tests)
     skipped = [{"line": m.line, "row": m.label(), "why": model.unsupported(m)}
                for m, ok in zip(tests, mask) if not ok]
@@ -197,8 +260,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
     ev = _Evaluator(used, model, space)
 
     options = {"learning_rate": learning_rate} if optimizer == "adam" else {}
-    if jacobian == "broyden":
-        options["jacobian"] = "broyden"
+    if jacobian != "exact":
+        options["jacobian"] = jacobian
     fingerprint = _fingerprint(used, model, space, optimizer, options)
     state_path = os.path.join(state_dir, STATE_FILE) if state_dir else None
     if state_dir:
@@ -231,7 +294,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
                        reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
                        gtol=gtol, start_values={n: float(v) for n, v in
                                                 space.to_physical(jnp.asarray(u0)).items()},
-                       broyden=jacobian == "broyden", J0=J0, J0_residuals=r_old)
+                       broyden=jacobian != "exact", J0=J0, J0_residuals=r_old,
+                       difference_step=DIFFERENCE_STEP if jacobian == "difference" else None,
+                       difference_ev=(_Evaluator(used, difference_model, space)
+                                      if difference_model is not None else None))
     finally:
         reporter.close()
     u = np.asarray(state["u"], dtype=float)
@@ -299,6 +365,13 @@ class _Progress:
 #: constant; beyond it the linearisation that proposes the step is not trusted
 MAX_STEP = 3.0
 
+#: the step in u (log / logit units: 1 % of a log-transformed constant) of the forward
+#: differences of ``jacobian="difference"``.  At the demo's start (4 cells per radius) it gives
+#: columns within 4-33 % of ``jacfwd``'s and as good a first step (loss 14.5 against 14.2); a
+#: step of 0.05 gave columns 14-57 % off, a secant over the forces' curvature that far from
+#: the answer, and a first step to loss 42 (benchmarks/README.md)
+DIFFERENCE_STEP = 0.01
+
 #: refused trials (constants that are not a usable soil) within one LM iteration before the
 #: fit stops on the edge of the usable soils
 _MAX_REFUSALS = 30
@@ -306,7 +379,7 @@ _MAX_REFUSALS = 30
 
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None,
-            J0_residuals=None, **__):
+            J0_residuals=None, difference_step=None, difference_ev=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
@@ -328,7 +401,16 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         raise ValueError("the starting constants are not a usable soil: " + unusable[0])
     if broyden and "J" in state:
         r, J = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
-    elif broyden and J0 is not None:
+    elif broyden and difference_step is not None and difference_ev is None:
+        report.warn(f"  the starting Jacobian by forward differences: {len(u) + 1} forward "
+                    "evaluations")
+        r, J = ev.residuals_and_difference_jacobian(u, difference_step)
+    elif broyden and (J0 is not None or difference_ev is not None):
+        if difference_ev is not None:
+            report.warn(f"  the starting Jacobian by forward differences of "
+                        f"{_model_label(difference_ev.model)}: {len(u) + 1} forward runs of it, "
+                        "scaled to this model's forces")
+            J0_residuals, J0 = difference_ev.residuals_and_difference_jacobian(u, difference_step)
         r, J = ev.residuals(u), J0
         if J0_residuals is not None:  # J0's model's residuals at u: scale by F_new / F_old
             y, s = np.asarray(ev.tests.values), np.asarray(ev.tests.uncertainties)
@@ -344,6 +426,8 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     # the same constants (how much the resolution moves the predictions, calibrate.stages)
     if saved is None:
         state["r_start"] = [float(v) for v in r]
+        if broyden and difference_step is not None:
+            _save(state_path, state, None)  # the difference Jacobian cost a run per constant
     if not np.all(np.isfinite(r)):
         raise ValueError("at the starting constants these tests go unstable (NaN or CFL > 1): "
                          + "; ".join(ev.unstable_rows(r)) + ". Start from other constants, or "

@@ -37,6 +37,7 @@ ln(constants), where < 1 means "known to worse than ±100 %"):
 from __future__ import annotations
 
 import abc
+import dataclasses
 import math
 from typing import Callable
 
@@ -52,6 +53,10 @@ from .data import Measurement, TestSet
 
 __all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedModel",
            "richardson_weight", "make_model", "MODELS"]
+
+
+#: :meth:`Model.covering_key` of keys that no one compilation serves.
+NO_COVER = object()
 
 
 class Model(abc.ABC):
@@ -93,6 +98,19 @@ class Model(abc.ABC):
         """What of the compiled model depends on the (concrete) constants, hashable: ``None``
         for a model whose structure does not (the MPM model's time step does)."""
         return None
+
+    def headroom_key(self, key):
+        """The key a fit compiles when ``key`` is not covered yet: ``key`` itself, or one
+        that covers more trials than it (see :meth:`MPMModel.headroom_key`)."""
+        return key
+
+    def covering_key(self, keys):
+        """A static key whose compilation predicts, for the constants of every one of
+        ``keys``, what their own would, or :data:`NO_COVER` (the default: equal keys cover
+        each other).  A fit reuses a compilation for any trial it covers, and compiles once
+        for a set of points (a difference Jacobian)."""
+        keys = list(keys)
+        return keys[0] if all(k == keys[0] for k in keys) else NO_COVER
 
     def describe(self) -> dict:
         return {"name": self.name}
@@ -258,17 +276,24 @@ class MPMModel(Model):
     128 s for ``jacfwd`` over three constants, three runs 8.5 s and 57 s; compilation
     6-18 s either way.  A larger spread (fewer compilations) pays on an accelerator.
 
-    The time step follows the trial constants and each test's own velocity: it is sized for
-    the fastest wave the trial soil carries (:func:`jaxpen.analytic.max_wave_speed` at the
-    batch's fastest body, not the test set's), rounded up
-    to the next level of a geometric ladder (ratio ``wave_speed_ratio``).  Constants that stay
-    on one level share one compilation; a fit that moves to stiffer sand moves up the ladder
-    (a recompilation) instead of stepping past the CFL limit.  The level depends only on the
-    constants, so an interrupted fit resumes to the same numbers.
+    The time step follows the trial constants and each test's own velocity: it is ``cfl`` of
+    the CFL limit of the trial soil's fastest wave (:func:`jaxpen.analytic.wave_speed` at the
+    batch's fastest body, not the test set's), computed inside the run
+    (``SimConfig(soil_time_step=True)``), so the predictions are continuous and differentiable
+    in the constants through the step as well.  The number of steps is static: it is sized
+    for that wave speed rounded up to the next level of a geometric ladder (ratio
+    ``wave_speed_ratio``), and the run covers as much more than its duration as the level
+    exceeds the soil's speed.  Constants that stay on one level share one compilation; a fit
+    that moves to stiffer sand moves up the ladder (a recompilation) and never steps past the
+    CFL limit, nor ends a run early.  Before, the step itself was sized for the level: the
+    predictions then jumped where the constants crossed a level (at 4 and 7 cells per radius
+    extrapolated, by 2.5 % on the flat nose's 400 m/s rows where A crosses 437 m/s), and the
+    fit stopped at such a cliff.  The level depends only on the constants, so an interrupted
+    fit resumes to the same numbers.  Without a ``key`` (:meth:`predictor`), the step is
+    sized for the paper's sand, statically.
 
-    The step is ``cfl`` (default 0.5) of that limit, exactly: the output interval is the whole
-    number of steps closest to 1 µs, instead of the step being rounded down to a divisor of
-    1 µs (at 4 cells per radius and 200 m/s: 384 ns, where the rounding gave 333).  The longer
+    The output interval is the whole number of steps closest to 1 µs (at the level's step),
+    instead of the step being rounded down to a divisor of 1 µs (at 4 cells per radius and 200 m/s: 384 ns, where the rounding gave 333).  The longer
     the step, the closer the coarse forces are to converged: every step's
     particle-to-grid-to-particle transfer smooths the velocity field a little, a numerical
     viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
@@ -353,7 +378,8 @@ class MPMModel(Model):
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
-                "cfl": self.cfl, "flat_edge_fillet_cells": self.flat_edge_fillet,
+                "cfl": self.cfl, "time_step": "the trial soil's (soil_time_step)",
+                "flat_edge_fillet_cells": self.flat_edge_fillet,
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
@@ -391,9 +417,24 @@ class MPMModel(Model):
         """The wave speed (m/s) the time step is sized for: the trial soil's fastest wave
         rounded up to the ladder ``1000 m/s × wave_speed_ratio^k``."""
         from jaxpen import analytic
-        c = analytic.max_wave_speed(max_velocity, params)
-        k = math.ceil(math.log(c / 1000.0) / math.log(self.wave_speed_ratio) - 1e-9)
-        return float(1000.0 * self.wave_speed_ratio ** k)
+        return self._level(self._rung(analytic.max_wave_speed(max_velocity, params)))
+
+    def _rung(self, speed: float) -> int:
+        """The ladder's rung ``k`` of a wave speed (m/s) at or above it."""
+        return math.ceil(math.log(speed / 1000.0) / math.log(self.wave_speed_ratio) - 1e-9)
+
+    def _level(self, rung: int) -> float:
+        return float(1000.0 * self.wave_speed_ratio ** rung)
+
+    def headroom_key(self, key):
+        """``key`` one rung higher for every velocity: the compilation a fit makes when it
+        needs a new one, so that the next trials (a stiffer or softer soil moves the rungs of
+        some velocities by one) reuse it.  It costs each run up to ``wave_speed_ratio`` - 1
+        more steps (the record's overrun past the test's end); a compilation costs 10-20 runs'
+        time at 4 and 7 cells per radius."""
+        if not isinstance(key, tuple):
+            return key
+        return tuple((v, self._level(self._rung(level) + 1)) for v, level in key)
 
     def static_key(self, tests: TestSet, params: AbstractSoil):
         """The time-step level of every test velocity for these (concrete) constants:
@@ -406,6 +447,16 @@ class MPMModel(Model):
         in the time step: each step's transfer smooths the velocity field)."""
         velocities = sorted({float(m.velocity) for m in tests})
         return tuple((v, self.wave_speed_level(v, params)) for v in velocities)
+
+    def covering_key(self, keys):
+        """The highest level of every velocity over ``keys``: a level sets only the number of
+        steps (the step itself is the trial soil's), so a higher one predicts the same forces
+        over a longer record (``Result.test_end``)."""
+        keys = list(keys)
+        if any(not isinstance(k, tuple) for k in keys) or len({tuple(v for v, _ in k)
+                                                                for k in keys}) != 1:
+            return super().covering_key(keys)
+        return tuple((v, max(dict(k)[v] for k in keys)) for v, _ in keys[0])
 
     @staticmethod
     def batch_wave_speed(key, velocities):
@@ -426,15 +477,21 @@ class MPMModel(Model):
         h = radius / self.resolution
         kw = dict(nose=nose, drive=jaxpen.ConstantVelocity(), cells_per_radius=self.resolution,
                   duration=duration, max_velocity=v_max, wave_speed=wave_speed, cfl=self.cfl,
+                  soil_time_step=wave_speed is not None,
                   soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h))
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
         if "output_interval" in self.config_overrides or config.dt is not None:
             return config
         # The step at the limit itself: the output interval a whole number of steps, the one
-        # closest to SimConfig's 1 µs (a record still sampled finer than the 2 µs filter).
+        # closest to SimConfig's 1 µs (a record still sampled finer than the 2 µs filter).  With
+        # the trial soil's step that number is the paper's sand's, on every level: the record's
+        # sampling then changes continuously with the constants, and a level only its length
+        # (the peaks moved by up to 4 % where a level changed the number).
         dt = cfl_time_step(config)
-        return jaxpen.SimConfig(**{**kw, "output_interval": max(1, round(1e-6 / dt)) * dt})
+        reference = cfl_time_step(dataclasses.replace(config, wave_speed=None))
+        steps = max(1, round(1e-6 / (reference if config.soil_time_step else dt)))
+        return jaxpen.SimConfig(**{**kw, "output_interval": steps * dt})
 
     def _group_predictor(self, config, quantities, velocities, key=None):
         import jaxpen
@@ -560,6 +617,15 @@ class ExtrapolatedModel(Model):
 
     def static_key(self, tests: TestSet, params: AbstractSoil):
         return (self.coarse.static_key(tests, params), self.fine.static_key(tests, params))
+
+    def headroom_key(self, key):
+        return (self.coarse.headroom_key(key[0]), self.fine.headroom_key(key[1]))
+
+    def covering_key(self, keys):
+        keys = list(keys)
+        coarse = self.coarse.covering_key([k[0] for k in keys])
+        fine = self.fine.covering_key([k[1] for k in keys])
+        return NO_COVER if NO_COVER in (coarse, fine) else (coarse, fine)
 
     def predictor(self, tests: TestSet, key=None) -> Callable[[AbstractSoil], jax.Array]:
         k1, k2 = (None, None) if key is None else key

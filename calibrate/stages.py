@@ -71,12 +71,16 @@ class Stage:
 
     ``jacobian="broyden"`` starts from the previous stage's Jacobian (same rows and constants)
     and updates it from each step (one forward evaluation per iteration, see
-    :func:`calibrate.fit`); ``"exact"`` evaluates ``jacfwd`` at every accepted point.
+    :func:`calibrate.fit`); ``"difference"`` starts instead from forward differences at the
+    stage's start, of ``jacobian_model`` if given (a cheaper model of the same rows, scaled to
+    this one's forces: an extrapolated model's coarse resolution); ``"exact"`` evaluates
+    ``jacfwd`` at every accepted point.
     """
 
     model: Model
     max_iter: int = 20
     jacobian: str = "exact"
+    jacobian_model: Model | None = None
 
     @property
     def name(self) -> str:
@@ -459,6 +463,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                      progress=progress, jacobian=stage.jacobian,
                      initial_jacobian=previous_J if stage.jacobian == "broyden" else None,
                      initial_jacobian_residuals=previous_r,
+                     difference_model=(stage.jacobian_model if stage.jacobian == "difference"
+                                       else None),
                      **fit_kwargs)
         summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)

@@ -38,6 +38,7 @@ __all__ = [
     "uniaxial_deviator",
     "piston_shock",
     "max_wave_speed",
+    "wave_speed",
     "loading_density",
     "quasi_steady_force",
     "cone_drag_coefficient",
@@ -295,8 +296,8 @@ def max_wave_speed(max_velocity: float, params: AbstractSoil | None = None) -> f
     density ``rho*`` is taken without strength, which puts it higher (a bound from above).
     Every explicit solver of the project sizes its time step with this one function.
 
-    Concrete numbers (NumPy float64), whether JAX runs in float64 or float32, and also when
-    called while tracing.
+    Concrete numbers (a Python float), also when called while tracing; :func:`wave_speed`
+    is the same bound as a traced, differentiable array.
 
     Args:
         max_velocity: body speed, m/s (> 0).
@@ -304,27 +305,50 @@ def max_wave_speed(max_velocity: float, params: AbstractSoil | None = None) -> f
     """
     params = SandParams() if params is None else params
     with jax.ensure_compile_time_eval():
+        v = float(max_velocity)
         rho0 = float(params.rho0)
-        top = float(params.density_limit())
+        top = float(params.density_limit()) * (1.0 - 1e-6)
+        p_top = float(np.asarray(params.loading_curve(jnp.asarray(top))[0]))
+        if p_top * (1.0 / rho0 - 1.0 / top) - v * v <= 0:
+            raise ValueError(f"no shock state below the density limit of "
+                             f"{type(params).__name__} for {v:g} m/s: "
+                             f"{params.density_limit_hint()}")
+        return float(wave_speed(v, params))
 
-        def residual(rho):  # Rayleigh line of the strength-free shock, increasing in rho
-            p = np.asarray(params.loading_curve(jnp.asarray(rho))[0], dtype=float)
-            return p * (1.0 / rho0 - 1.0 / rho) - float(max_velocity) ** 2
 
-        lo, hi = rho0, top * (1.0 - 1e-6)
-        for _ in range(3):  # three nested grids: 1e-9 of the density range
-            grid = np.linspace(lo, hi, 1001)
-            g = residual(grid)
-            k = int(np.argmax(g > 0))
-            if k == 0:
-                raise ValueError(f"no shock state below the density limit of "
-                                 f"{type(params).__name__} for {float(max_velocity):g} m/s: "
-                                 f"{params.density_limit_hint()}")
-            lo, hi = grid[k - 1], grid[k]
-        rho_s = 0.5 * (lo + hi)
-        relief = float(np.asarray(params.relief_slope(jnp.asarray(rho_s))))
-        G = float(params.G)
-    return float(np.sqrt(relief + 4.0 * G / (3.0 * rho_s)))
+def wave_speed(max_velocity: ArrayLike, params: AbstractSoil) -> Array:
+    """:func:`max_wave_speed` as a traced array, m/s: continuous and differentiable in the
+    soil constants (and in ``max_velocity``, m/s), for a time step that follows a trial soil
+    inside ``jit``, ``vmap`` and ``jacfwd`` (``SimConfig(soil_time_step=True)``).
+
+    The strength-free shock density ``rho*`` solves the Rayleigh line ``p(rho) (1/rho0 -
+    1/rho) = V²`` by three nested 1001-point grids over ``[rho0, density_limit]`` (1e-9 of
+    the range), found on the constants' values; its derivative is the implicit one,
+    ``-(dg/dθ) / (dg/drho)``, by one Newton step whose value is zero.  Past the density
+    limit (no shock state) the result is NaN: :func:`max_wave_speed` names that case.
+    """
+    v = jnp.asarray(max_velocity)
+    frozen, v_frozen = jax.lax.stop_gradient((params, v))
+
+    def rayleigh(rho, soil, speed):  # increasing in rho
+        return soil.loading_curve(rho)[0] * (1.0 / soil.rho0 - 1.0 / rho) - speed**2
+
+    lo = jnp.asarray(frozen.rho0, dtype=jnp.result_type(frozen.rho0, float))
+    hi = jnp.asarray(frozen.density_limit(), lo.dtype) * (1.0 - 1e-6)
+    found = rayleigh(hi, frozen, v_frozen) > 0
+    s = jnp.linspace(0.0, 1.0, 1001, dtype=lo.dtype)
+    for _ in range(3):
+        grid = lo + (hi - lo) * s
+        k = jnp.maximum(jnp.argmax(rayleigh(grid, frozen, v_frozen) > 0), 1)
+        lo, hi = grid[k - 1], grid[k]
+    rho_s = 0.5 * (lo + hi)
+    # value rho_s; tangent -(dg/dtheta + dg/dV) / (dg/drho), the implicit one
+    g = rayleigh(rho_s, params, v)
+    slope = jax.grad(rayleigh)(rho_s, frozen, v_frozen)
+    rho_s = rho_s - (g - jax.lax.stop_gradient(g)) / slope
+    relief = params.relief_slope(rho_s)
+    c = jnp.sqrt(relief + 4.0 * params.G / (3.0 * rho_s))
+    return jnp.where(found, c, jnp.nan)
 
 
 def _loading_residual(rho, args):

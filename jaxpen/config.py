@@ -72,6 +72,15 @@ class SimConfig(eqx.Module):
             (:func:`jaxpen.analytic.max_wave_speed`).  Give it for stiffer soils, e.g.
             ``analytic.max_wave_speed(max_velocity, params)``.
         cfl: safety factor on the CFL step ``h / (c_max + max_velocity)``.
+        soil_time_step: ``False`` (default): the step is sized for ``wave_speed`` (a static
+            number).  ``True``: the run steps at ``cfl`` of the CFL limit of its own soil
+            constants, ``cfl · h / (c + max_velocity)`` with ``c`` their
+            :func:`jaxpen.analytic.wave_speed` (traced), so that its forces are continuous and
+            differentiable in the constants through the step too (a calibration's model); the
+            static step sized for ``wave_speed``, which must bound ``c`` from above (checked
+            before a concrete run), then only sets the number of steps, and the run covers
+            ``n_out`` output intervals of ``steps_per_output`` of its own steps: at least
+            ``duration``, as much longer as ``wave_speed`` exceeds ``c``.  Needs ``dt`` None.
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
             ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (added to ``p`` in the
             stress, never to the history ``rho_max``).  Defaults (0.5, 2.0): the wide flat
@@ -109,6 +118,7 @@ class SimConfig(eqx.Module):
     wave_speed: float | None = eqx.field(
         static=True, default=None, converter=lambda x: None if x is None else _static_float(x))
     cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
+    soil_time_step: bool = eqx.field(static=True, default=False)
     viscosity_linear: float = eqx.field(static=True, default=0.5, converter=_static_float)
     viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
     contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
@@ -162,7 +172,7 @@ class Layout(NamedTuple):
     n_r: int  # cells in r: nodes i = 0..n_r at r = i h, plus ghosts i = -1 (mirror), n_r + 1
     n_z: int  # cells in z: nodes j = 0..n_z at z = z_lo + j h, plus ghosts j = -1, n_z + 1
     z_lo: float  # top of the grid (z = -headroom), m
-    dt: float  # time step, s
+    dt: float  # time step, s (with soil_time_step: the shortest the run may take)
     steps_per_output: int
     n_out: int
     particles: np.ndarray  # initial particle positions (N, 2), m

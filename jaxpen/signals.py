@@ -104,7 +104,9 @@ def peak_force(result, width: ArrayLike = DEFAULT_FILTER_WIDTH,
     maximum; on a smooth crest it sits about ``T / 2`` (≈ 0.5 % at the default) below it.
 
     Args:
-        result: a ``Result`` (``t`` in s, ``force`` in N).
+        result: a ``Result`` (``t`` in s, ``force`` in N; with a ``test_end``, s, the peak is
+            sought before it, the filtered force weighted by ``sigmoid((test_end - t) / (Δt /
+            4))``).
         width: Gaussian filter width, s (see :func:`filtered`); the peak depends on it.
         temperature: smooth-max temperature as a fraction of the hard peak (default 1 %).
         hard: ``True`` returns the plain maximum of the filtered force (for reporting; its
@@ -114,6 +116,14 @@ def peak_force(result, width: ArrayLike = DEFAULT_FILTER_WIDTH,
         Peak force, N (scalar).
     """
     ff = filtered(result, width)
+    end = getattr(result, "test_end", None)
+    if end is not None:
+        # A run that steps at its soil's own step records past the test's end by as much as
+        # its static step count overruns (Result.test_end): the peak is sought before the end,
+        # with an edge of a quarter sample so that it stays continuous as the samples move.
+        t = jnp.asarray(result.t)
+        spacing = t[..., 1:2] - t[..., 0:1]
+        ff = ff * jax.nn.sigmoid((end - t) / (0.25 * spacing))
     if hard:
         return jnp.max(ff)
     scale = temperature * jnp.max(jnp.abs(ff))

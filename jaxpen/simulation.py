@@ -113,6 +113,10 @@ class Result(eqx.Module):
         rho0: initial soil density, kg/m³.
         snapshots: particle snapshots, a :class:`Snapshots` (``None``: no
             ``config.outputs.snapshot_times``).
+        test_end: ``config.duration``, s, for a run that steps at its soil's own step
+            (``config.soil_time_step``) and so records past it: the samples after it are the
+            overrun of the static step count, no part of the test, and the peak force is sought
+            before it (:func:`jaxpen.signals.peak_force`); ``None`` (static): the whole record.
     """
 
     t: Float[Array, " n_out"]
@@ -129,6 +133,7 @@ class Result(eqx.Module):
     rho0: Float[Array, ""]
     nose: AbstractNose = eqx.field(static=True)
     snapshots: Snapshots | None = None
+    test_end: float | None = eqx.field(static=True, default=None)
 
     def check(self, params: AbstractSoil | None = None) -> "Result":
         """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable.
@@ -199,6 +204,22 @@ def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276
             meter.close()
 
 
+def time_step(config: SimConfig, params: AbstractSoil) -> Array:
+    """The step a run takes, s (a traced scalar of ``config.dtype``): ``layout(config).dt``,
+    or with ``config.soil_time_step`` ``cfl · h / (c + max_velocity)`` for the wave speed ``c``
+    of ``params`` themselves (:func:`jaxpen.analytic.wave_speed`), continuous and
+    differentiable in the constants.  The latter is at least the layout's step when
+    ``config.wave_speed`` bounds ``c`` (checked before a concrete run), so the run's
+    ``layout(config)`` step count then covers at least ``config.duration``."""
+    lay = layout(config)
+    dtype = jnp.dtype(config.dtype)
+    if not config.soil_time_step:
+        return jnp.asarray(lay.dt, dtype)
+    from .analytic import wave_speed
+    c = wave_speed(jnp.asarray(config.max_velocity, dtype), params)
+    return (config.cfl * lay.h / (c + config.max_velocity)).astype(dtype)
+
+
 _METERS: dict = {}
 _TICKETS = itertools.count(1)
 
@@ -215,7 +236,8 @@ def _progress_tick(ticket, k):
 @functools.partial(jax.jit, static_argnums=(0, 5))
 def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=False) -> Result:
     lay = layout(config)
-    dynamic = Dynamic(params=params, friction=friction)
+    dt = time_step(config, params)
+    dynamic = Dynamic(params=params, friction=friction, dt=dt)
     state0 = init_state(config, params, velocity)
     drive = config.drive
 
@@ -269,7 +291,8 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
     (_, _, snaps), (force, depth, vel, cfl, mass, momentum, nan, rod_force, pressure) = \
         jax.lax.scan(outer, (state0, jnp.zeros((), bool), snaps0), jnp.arange(lay.n_out),
                      length=lay.n_out)
-    t = jnp.arange(1, lay.n_out + 1, dtype=force.dtype) * config.output_interval
+    spacing = lay.steps_per_output * dt  # the output interval, s (config's, or the soil's)
+    t = jnp.arange(1, lay.n_out + 1, dtype=force.dtype) * spacing
     unstable = nan | (jax.lax.cummax(cfl) > _CFL_LIMIT)
     contact_pressure = None
     if n_bins:
@@ -281,10 +304,11 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
     snapshots = None
     if n_snap:
         r, z, rho, p, v = snaps
-        snapshots = Snapshots(t=jnp.asarray((snap_idx + 1) * config.output_interval, force.dtype),
+        snapshots = Snapshots(t=jnp.asarray(snap_idx + 1, force.dtype) * spacing,
                               r=r, z=z, density=rho, pressure=p, velocity=v,
                               mass=state0.particles.mass)
     return Result(t=t, force=force, depth=depth, velocity=vel, rod_force=rod_force if has_rod else None,
                   contact_pressure=contact_pressure, max_cfl=cfl, total_mass=mass,
                   soil_momentum=momentum, has_nan=nan, unstable=unstable, rho0=params.rho0,
-                  nose=config.nose, snapshots=snapshots)
+                  nose=config.nose, snapshots=snapshots,
+                  test_end=config.duration if config.soil_time_step else None)

@@ -275,6 +275,15 @@ def config_problems(config, velocity=None) -> list[str]:
     if bad:
         problems.append(f"snapshot_times {bad} lie outside [0, duration = {config.duration:g} s]; "
                         "request times within the run or lengthen the duration")
+    from .rod import MeasuringRod
+    if config.soil_time_step and isinstance(config.drive, MeasuringRod):
+        problems.append("soil_time_step needs a rigid body (ConstantVelocity or FreeFlight): "
+                        "the measuring rod's sub-steps per soil step are static; use "
+                        "soil_time_step=False with a rod")
+    if config.soil_time_step and config.dt is not None:
+        problems.append(f"soil_time_step steps at cfl of the soil's own limit, and dt = "
+                        f"{config.dt:g} s fixes the step: give one of them (dt=None or "
+                        "soil_time_step=False)")
     if not problems and config.dt is not None:
         from .config import cfl_time_step
         with jax.ensure_compile_time_eval():
@@ -321,10 +330,28 @@ def _time_step_problem(config, params) -> str | None:
     values = {f: np.asarray(getattr(params, f)) for f in defaults}
     if any(values[f].ndim > defaults[f].ndim for f in defaults):
         return None  # a batch of constants (vmap): checked member by member elsewhere
+    lay = layout(config)
+    if config.soil_time_step:
+        from .config import max_wave_speed as bound_of
+        c = max_wave_speed(config.max_velocity, params)
+        bound = bound_of(config)
+        if c > bound * (1.0 + 1e-6):
+            return (f"these soil constants carry waves at ~{c:.0f} m/s, faster than the "
+                    f"{bound:.0f} m/s that config.wave_speed sizes the number of steps for: "
+                    f"with soil_time_step the run would end before config.duration; set "
+                    f"config.wave_speed >= {c:.0f} (jaxpen.analytic.max_wave_speed)")
+        dt = config.cfl * lay.h / (c + config.max_velocity)
+        reach = config.max_velocity * lay.n_out * lay.steps_per_output * dt + 4 * lay.h
+        if reach > config.soil_depth:
+            return (f"with soil_time_step these soil constants take steps of {dt:.3g} s, "
+                    f"{bound / c:.3g} x the number of steps' own, and the body can reach "
+                    f"{reach:g} m, past soil_depth {config.soil_depth:g} m: deepen the soil, "
+                    "shorten the duration or set config.wave_speed closer to "
+                    f"{c:.0f} m/s (jaxpen.analytic.max_wave_speed)")
+        return None
     if type(params) is SandParams and all(np.array_equal(values[f], defaults[f])
                                           for f in defaults):
         return None  # the paper's sand: the default time step is sized for it
-    lay = layout(config)
     c = max_wave_speed(config.max_velocity, params)
     cfl = lay.dt * (c + config.max_velocity) / lay.h
     if cfl <= 1.0:

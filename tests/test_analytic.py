@@ -307,3 +307,31 @@ def test_piston_shock_gradients_where_the_cap_releases_early():
         step = jnp.zeros(4).at[i].set(1e-5 * theta0[i])
         fd = (stress(theta0 + step) - stress(theta0 - step)) / (2 * step[i])
         np.testing.assert_allclose(jac[i], fd, rtol=1e-4, err_msg=names[i])
+
+
+@pytest.mark.parametrize("velocity", [100.0, 300.0])
+def test_traced_wave_speed_is_the_bound_and_its_gradient_the_implicit_one(velocity):
+    """``analytic.wave_speed`` (the traced bound a soil-following time step uses) equals
+    ``max_wave_speed`` and differentiates through the shock density it solves for: each
+    constant's derivative against central differences (at 100 m/s the shock state lies on the
+    power law, where n matters; at 300 m/s on the Hugoniot), under jit and vmap alike."""
+    p = SandParams()
+    assert float(analytic.wave_speed(velocity, p)) == pytest.approx(
+        analytic.max_wave_speed(velocity, p), rel=1e-12)
+    names = ["M", "n", "A", "B", "G"]
+    x0 = jnp.array([float(getattr(p, k)) for k in names] + [velocity])
+
+    def c(x):
+        return analytic.wave_speed(x[-1], p.replace(**dict(zip(names, x[:-1]))))
+
+    grad = np.asarray(jax.jit(jax.grad(c))(x0))
+    assert np.all(np.isfinite(grad))
+    for i, name in enumerate(names + ["velocity"]):
+        fd = central_difference(lambda v: c(x0.at[i].set(v)), float(x0[i]), rel_step=1e-4)
+        # (atol: a millionth of the speed's own scale c / x, for the zero derivatives)
+        np.testing.assert_allclose(grad[i], fd, rtol=2e-3, err_msg=name,
+                                   atol=1e-6 * 3e3 / abs(float(x0[i])))
+    assert (abs(grad[1]) > 0) == (velocity < 200.0)  # n only on the power law
+    batch = jax.vmap(lambda A: analytic.wave_speed(velocity, p.replace(A=A)))(jnp.array([450.0, 500.0]))
+    np.testing.assert_allclose(batch, [analytic.max_wave_speed(velocity, p.replace(A=a))
+                                       for a in (450.0, 500.0)], rtol=1e-12)

@@ -180,3 +180,49 @@ def test_wave_speed_bound_is_the_same_without_x64():
                          timeout=120, env={**os.environ, "JAX_ENABLE_X64": "0"}, check=True)
     from jaxpen import analytic
     assert float(out.stdout.strip()) == pytest.approx(analytic.max_wave_speed(300.0), rel=1e-5)
+
+
+def test_soil_time_step_follows_the_constants_and_differentiates_through_them():
+    """``SimConfig(soil_time_step=True)``: the run steps at ``cfl`` of its own soil's CFL limit
+    (sampled every ``steps_per_output`` of those steps), the static bound only counting the
+    steps; forward mode through the step as well as the soil agrees with central differences
+    (the step moves with A and G); a soil faster than the bound, or a fixed ``dt`` beside it,
+    is refused before running."""
+    from jaxpen import analytic
+    from jaxpen.config import layout
+    c = analytic.max_wave_speed(300.0, PARAMS)
+    cfg = dataclasses.replace(TINY, soil_time_step=True, wave_speed=1.1 * c)
+    lay = layout(cfg)
+    for soil in (PARAMS, PARAMS.replace(A=450.0)):
+        res = jaxpen.simulate(cfg, soil, 276.0).check()
+        dt = cfg.cfl * lay.h / (analytic.max_wave_speed(300.0, soil) + 300.0)
+        assert dt >= lay.dt
+        np.testing.assert_allclose(np.diff(np.asarray(res.t)), lay.steps_per_output * dt,
+                                   rtol=1e-12)
+        assert float(res.max_cfl.max()) < 1.0
+
+    def mean_force(x):
+        soil = PARAMS.replace(A=x[0], G=x[1])
+        return jnp.mean(jaxpen.simulate(cfg, soil, 276.0).force[2:])
+
+    x0 = jnp.array([float(PARAMS.A), float(PARAMS.G)])
+    fwd = np.asarray(jax.jacfwd(mean_force)(x0))
+    for i in range(2):
+        fd = central_difference(lambda v: mean_force(x0.at[i].set(v)), float(x0[i]), rel_step=1e-5)
+        np.testing.assert_allclose(fwd[i], fd, rtol=1e-3)
+    # the step's share: with the same step held fixed, the same force and another derivative
+    dt0 = cfg.cfl * lay.h / (c + 300.0)
+    interval = lay.steps_per_output * dt0
+    fixed = dataclasses.replace(TINY, dt=dt0, output_interval=interval,
+                                duration=lay.n_out * interval)
+    held = lambda x: jnp.mean(jaxpen.simulate(fixed, PARAMS.replace(A=x[0], G=x[1]),  # noqa: E731
+                                              276.0).force[2:])
+    np.testing.assert_allclose(held(x0), mean_force(x0), rtol=1e-12)
+    assert abs(float(jax.jacfwd(held)(x0)[0]) / fwd[0] - 1) > 1e-2
+    with pytest.raises(ValueError, match="wave_speed"):
+        jaxpen.simulate(dataclasses.replace(cfg, wave_speed=0.9 * c), PARAMS, 276.0)
+    with pytest.raises(ValueError, match="soil_time_step"):
+        jaxpen.simulate(dataclasses.replace(cfg, dt=1e-7), PARAMS, 276.0)
+    with pytest.raises(ValueError, match="rigid body"):  # the rod's sub-steps are static
+        jaxpen.simulate(dataclasses.replace(cfg, drive=jaxpen.MeasuringRod(radius=0.005)),
+                        PARAMS, 276.0)

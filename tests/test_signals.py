@@ -173,3 +173,36 @@ def test_grad_of_vmap_equals_vmap_of_grad():
     g1 = jax.grad(lambda a: jnp.sum(jax.vmap(peak)(a)))(amps)
     g2 = jax.vmap(jax.grad(peak))(amps)
     assert_close(g1, g2, rtol=1e-12)
+
+
+class EndedResult(FakeResult):
+    test_end: float = eqx.field(static=True, default=None)
+
+
+def test_peak_is_sought_before_the_test_end_and_moves_continuously_with_the_samples():
+    """A run that steps at its soil's own step records past its test's end (``test_end``): a
+    force still rising there must not become the peak, and as the samples' spacing changes
+    (the step following the constants) the peak changes continuously."""
+    def record(stretch, end=60e-6):
+        t = T * stretch  # the same samples, spaced by the trial's step
+        force = 1e5 * (jnp.exp(-0.5 * ((t - 20e-6) / 3e-6) ** 2) + 0.05 * t / 1e-6)
+        v = 300.0 * jnp.ones_like(t)
+        return EndedResult(t=t, force=force, depth=v * t, velocity=v, rho0=jnp.asarray(1760.0),
+                           nose=FakeFlat(0.01), test_end=end)
+
+    r = record(1.0)
+    t = np.asarray(r.t)
+    ff = np.asarray(signals.filtered(r))
+    inside = ff[t <= 60e-6].max()
+    assert ff.max() > 1.5 * inside  # without the end, the rise past it would be the peak
+    # (the edge spans a quarter sample, over which the ramp rises 0.4 %; the smooth maximum sits
+    # a little further below on that edge)
+    hard = float(signals.peak_force(r, hard=True))
+    assert 0.99 * inside < hard <= inside
+    assert 0.98 * inside < float(signals.peak_force(r)) < hard
+    # moving the samples by a fraction of their spacing moves the peak by as little
+    stretches = np.linspace(1.0, 1.004, 9)  # the last sample inside crosses the end
+    peaks = np.array([float(signals.peak_force(record(s))) for s in stretches])
+    assert np.max(np.abs(np.diff(peaks))) < 2e-3 * peaks[0]
+    g = jax.grad(lambda s: signals.peak_force(record(s)))(1.002)
+    assert np.isfinite(float(g))

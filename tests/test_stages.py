@@ -87,23 +87,34 @@ def test_time_step_follows_the_trial_constants():
 
 
 def test_time_step_is_the_stated_fraction_of_the_cfl_limit():
-    """The MPM model steps at ``cfl`` of its level's CFL limit exactly (the record sampled at
-    the whole number of steps closest to 1 µs), not at a divisor of 1 µs below it: every
-    step's transfer smooths the velocity field, so fewer steps are both cheaper and closer to
-    converged (benchmarks/README.md)."""
+    """The MPM model steps at ``cfl`` of the trial soil's own CFL limit exactly
+    (``soil_time_step``), its level's only counting the steps; the record is sampled every
+    whole number of steps closest to 1 µs for the paper's sand, the same number on every level,
+    not at a divisor of 1 µs: every step's transfer smooths the velocity field, so fewer steps
+    are both cheaper and closer to converged (benchmarks/README.md), and a level must change
+    nothing but the record's length."""
     from jaxpen.config import cfl_time_step
+    stiff = SandParams().replace(A=700.0)
     for cfl in (0.7, 0.45):
         model = calibrate.MPMModel(resolution=4, cfl=cfl)
         assert model.describe()["cfl"] == cfl
         for v in (200.0, 400.0):
-            c = model.wave_speed_level(v, SandParams())
-            cfg = model.config("flat", 0.0, R, np.array([v]), wave_speed=c)
-            lay = layout(cfg)
-            limit = R / 4 / (c + v)  # h / (c + V)
-            assert lay.dt == pytest.approx(cfl * limit, rel=1e-12)
-            assert cfg.output_interval == pytest.approx(lay.steps_per_output * lay.dt, rel=1e-12)
-            assert abs(cfg.output_interval - 1e-6) <= 0.5 * lay.dt + 1e-15
-            assert lay.dt == pytest.approx(cfl_time_step(cfg), rel=1e-12)
+            own = R / 4 / (analytic.max_wave_speed(v, SandParams()) + v)  # h / (c + V)
+            steps = round(1e-6 / (cfl * own))
+            assert steps >= 1 and abs(steps * cfl * own - 1e-6) <= 0.5 * cfl * own
+            for params in (SandParams(), stiff):
+                c = model.wave_speed_level(v, params)
+                assert c >= analytic.max_wave_speed(v, params)
+                cfg = model.config("flat", 0.0, R, np.array([v]), wave_speed=c)
+                lay = layout(cfg)
+                assert cfg.soil_time_step and cfg.wave_speed == c
+                assert lay.dt == pytest.approx(cfl * R / 4 / (c + v), rel=1e-12)
+                assert lay.dt == pytest.approx(cfl_time_step(cfg), rel=1e-12)
+                assert lay.steps_per_output == steps
+                assert cfg.output_interval == pytest.approx(steps * lay.dt, rel=1e-12)
+                limit = R / 4 / (analytic.max_wave_speed(v, params) + v)
+                step = float(jaxpen.simulation.time_step(cfg, params))
+                assert step == pytest.approx(cfl * limit, rel=1e-9) and step >= lay.dt
     # an explicit output interval is kept (and the step rounded down to fit it, as SimConfig does)
     cfg = calibrate.MPMModel(resolution=4, output_interval=1e-6).config("flat", 0.0, R, np.array([200.0]))
     assert cfg.output_interval == 1e-6
@@ -470,11 +481,102 @@ def test_the_demos_stages():
     assert [(s.name, s.max_iter) for s in plain] == [("mpm4", 4), ("mpm7", 3)]
     assert all(s.jacobian == "broyden" and s.model.config_overrides == {"dtype": "float32"}
                for s in plain)
-    # extrapolated: the coarse stage only takes the Jacobian; the working one extrapolates the
-    # two finest to the data's resolution with the given order
+    # extrapolated: the coarser resolutions are fitted first; the working stage extrapolates
+    # the two finest to the data's resolution with the given order, from a difference Jacobian
     ext = mpm_stages((4, 6, 8), extrapolate=True, order=2.0, max_iter=5)
-    assert [(s.name, s.max_iter) for s in ext] == [("mpm4", 5), ("mpm6", 0),
-                                                   ("mpm6-8-to-16", 5)]
+    assert [(s.name, s.max_iter, s.jacobian) for s in ext] == [
+        ("mpm4", 5, "broyden"), ("mpm6-8-to-16", 5, "difference")]
+    working = mpm_stages((4, 7), extrapolate=True)
+    assert [(s.name, s.max_iter) for s in working] == [("mpm4-7-to-16", 5)]
+    assert working[0].jacobian_model is working[0].model.coarse  # the cheap differences
     last = ext[-1].model
     assert last.resolutions == (6, 8) and last.order == 2.0 and last.alternative_order == 1.0
     assert last.target_resolution == DATA_RESOLUTION
+
+
+def test_a_higher_time_step_level_covers_a_lower_one():
+    """The MPM model's level sets only the number of steps (the step is the trial soil's own),
+    so the highest level of each velocity serves every trial: ``covering_key``."""
+    from calibrate.model import NO_COVER
+    tests = calibrate.load_tests(calibrate.data_path("twin.csv"))
+    model = calibrate.MPMModel(resolution=4)
+    soft, stiff = SandParams().replace(A=430.0), SandParams().replace(A=700.0)
+    k_soft, k_stiff = model.static_key(tests, soft), model.static_key(tests, stiff)
+    assert k_soft != k_stiff
+    both = model.covering_key([k_soft, k_stiff])
+    assert both == tuple((v, max(a, b)) for (v, a), (_, b) in zip(k_soft, k_stiff))
+    assert model.covering_key([both, k_soft]) == both
+    assert model.covering_key([k_soft, k_soft]) == k_soft
+    assert model.covering_key([k_soft, k_soft[:1]]) is NO_COVER  # other velocities
+    # a new compilation is made a rung higher: it covers the next trials' rungs, bit for bit
+    up = model.headroom_key(k_soft)
+    assert [b / a for (_, a), (_, b) in zip(k_soft, up)] == pytest.approx(
+        [model.wave_speed_ratio] * len(up), rel=1e-12)
+    assert model.covering_key([up, model.static_key(tests, SandParams().replace(A=480.0))]) == up
+    ext = calibrate.ExtrapolatedModel(model, calibrate.MPMModel(resolution=7),
+                                      target_resolution=16)
+    pair = ext.covering_key([ext.static_key(tests, soft), ext.static_key(tests, stiff)])
+    assert pair == (both, both)
+    assert calibrate.AnalyticModel().covering_key([None, None]) is None
+
+
+class Levelled(Discretised):
+    """Discretised(8) with a static key that rises with A, as the MPM model's level does, and
+    predictions that do not depend on it; counts its compilations."""
+
+    name = "levelled"
+    builds: list = []
+
+    def static_key(self, tests, params):
+        return int(np.ceil(float(params.A) / 50.0))
+
+    def covering_key(self, keys):
+        return max(keys)
+
+    def predictor(self, tests, key=None):
+        Levelled.builds.append(key)
+        return super().predictor(tests)
+
+
+def test_a_difference_jacobian_stage_reaches_the_exact_answer_and_reuses_compilations(tmp_path):
+    tests = _data()
+    kw = dict(free=("A", "alpha"), start={"A": 420.0, "alpha": 0.5}, progress=False,
+              ftol=1e-14, xtol=1e-12, max_iter=40)
+    exact = calibrate.fit(tests, Discretised(8), **kw)
+    import importlib
+    fit_mod = importlib.import_module("calibrate.fit")
+    fit_mod._COMPILED.clear()
+    fit_mod._KEYS.clear()
+    Levelled.builds.clear()
+    original = fit_mod._Evaluator.residuals_and_jacobian
+    fit_mod._Evaluator.residuals_and_jacobian = None  # never called: no jacfwd
+    try:
+        diff = calibrate.fit(tests, Levelled(8), jacobian="difference",
+                             state_dir=str(tmp_path), **kw)
+    finally:
+        fit_mod._Evaluator.residuals_and_jacobian = original
+    for n in ("A", "alpha"):
+        assert diff.params[n] == pytest.approx(exact.params[n], rel=1e-6)
+    assert diff.jacobian_kind == "broyden"
+    # from A 420 (key 9) up to the answer 500 (key 10): no key compiled twice, and none below
+    # one already compiled (the difference points and every lower trial reuse a higher one)
+    assert Levelled.builds[0] == 9 and 10 in Levelled.builds
+    assert Levelled.builds == sorted(set(Levelled.builds))
+    state = json.loads((tmp_path / "fit_state.json").read_text())
+    assert state["history"][0]["iteration"] == 1 and np.asarray(state["J"]).shape == (4, 2)
+    with pytest.raises(ValueError, match="difference"):
+        calibrate.fit(tests, Discretised(8), jacobian="difference", optimizer="adam",
+                      **{k: v for k, v in kw.items() if k != "max_iter"})
+
+
+def test_a_coarse_models_differences_start_the_jacobian_scaled_to_the_fitted_models_forces():
+    # (a factor error 1 + 0.4 / N: the coarse differences, scaled, are the fine model's own)
+    tests = _data()
+    kw = dict(free=("A", "alpha"), start={"A": 450.0, "alpha": 0.5}, max_iter=0,
+              progress=False, jacobian="difference")
+    own = calibrate.fit(tests, Discretised(8), **kw)
+    coarse = calibrate.fit(tests, Discretised(8), difference_model=Discretised(4), **kw)
+    np.testing.assert_allclose(coarse.jacobian_u, own.jacobian_u, rtol=1e-8)
+    exact = calibrate.fit(tests, Discretised(8), **{**kw, "jacobian": "exact"})
+    # a forward difference of 1 % in u: within a few per cent of the local derivative here
+    np.testing.assert_allclose(own.jacobian_u, exact.jacobian_u, rtol=0.03)

@@ -13,10 +13,13 @@ from ..config import SimConfig, layout
 
 class Dynamic(eqx.Module):
     """Traced inputs of a run: the soil model with its constants (any
-    :class:`~jaxpen.soil_model.AbstractSoil`) and the Coulomb friction coefficient."""
+    :class:`~jaxpen.soil_model.AbstractSoil`), the Coulomb friction coefficient and the time
+    step, s (the layout's, or with ``SimConfig(soil_time_step=True)`` the one that follows the
+    soil constants)."""
 
     params: AbstractSoil
     friction: Float[Array, ""]
+    dt: Float[Array, ""]
 
 
 class Particles(eqx.Module):

@@ -50,9 +50,11 @@ def _grid_constants(config: SimConfig, dtype):
 
 
 def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
-    """Advance the state by one time step ``layout(config).dt``."""
+    """Advance the state by one time step: ``layout(config).dt`` (a static number), or with
+    ``config.soil_time_step`` the traced ``dynamic.dt``."""
     lay = layout(config)
-    h, dt = lay.h, lay.dt
+    h = lay.h
+    dt = dynamic.dt if config.soil_time_step else lay.dt
     params = dynamic.params
     P = state.particles
     dtype = P.x.dtype
