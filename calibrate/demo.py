@@ -13,24 +13,23 @@ A: the peaks), 23, 16, 11 and 0.77 (M alone).  So M is not determined; n, A, B, 
 The demo fits n, A and alpha (the two leading directions) and holds M, B and G at stated values
 — here the paper's, which in a twin experiment are the truth, as the output says — because a
 five-constant Jacobian at 4 cells per radius alone takes about six minutes on 2 cores.  From a
-start 30 % off, three stages each start from the previous answer (:mod:`calibrate.stages`):
+start 30 % off, two stages each start from the previous answer (:mod:`calibrate.stages`):
 
 1. the analytic surrogate (seconds), on the rows it can predict;
-2. the MPM model at 4 cells per radius: one Jacobian (``jacfwd``) at its start, nothing more;
-3. the working stage: the runs at 4 and 7 cells per radius Richardson-extrapolated to the 16
+2. the working stage: the runs at 4 and 7 cells per radius Richardson-extrapolated to the 16
    cells per radius the data were made at (:class:`calibrate.ExtrapolatedModel`, order
-   ``--order``, default 2), from the coarse stage's Jacobian scaled to its forces and
-   Broyden-updated, three iterations at most.
+   ``--order``, default 2), from a Jacobian by forward differences of the 4 cells per radius
+   model at its start, scaled to the extrapolated forces, then Broyden-updated, five
+   iterations at most.
 
 Why extrapolated: the forces converge at about order 2 between 4 and 7 cells per radius, the
 flat nose's too now that the model rounds its edge by half a cell (calibrate.MPMModel).  At the
 true constants the extrapolated model is as close to the data as the 16 cells per radius runs
-that made them (chi^2 16 against 8.6; 7 cells per radius alone: 127), and the demo recovers
-n and alpha within their uncertainty and A 1.1 combined uncertainties low
-(benchmarks/README.md).  Its discretisation uncertainty is how far the fitted constants move if
-the order were 1 instead (docs/calibration.md).  ``--no-extrapolate`` runs the
-plain chain instead: 4 cells per radius (four iterations), then 7 cells per radius alone, whose
-discretisation uncertainty is the shift between the two.
+that made them, and the fit now converges to its minimum, where the truth's loss is the
+answer's to 0.1 % (benchmarks/README.md, eighth session).  Its discretisation uncertainty is
+how far the fitted constants move if the order were 1 instead (docs/calibration.md).
+``--no-extrapolate`` runs the plain chain instead: 4 cells per radius (four iterations), then 7
+cells per radius alone, whose discretisation uncertainty is the shift between the two.
 
 The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
 within 4e-4; docs/calibration.md); the fit itself is float64.
