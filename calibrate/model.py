@@ -284,29 +284,32 @@ class MPMModel(Model):
     for that wave speed rounded up to the next level of a geometric ladder (ratio
     ``wave_speed_ratio``), and the run covers as much more than its duration as the level
     exceeds the soil's speed.  Constants that stay on one level share one compilation; a fit
-    that moves to stiffer sand moves up the ladder (a recompilation) and never steps past the
-    CFL limit, nor ends a run early.  Before, the step itself was sized for the level: the
-    predictions then jumped where the constants crossed a level (at 4 and 7 cells per radius
-    extrapolated, by 2.5 % on the flat nose's 400 m/s rows where A crosses 437 m/s), and the
-    fit stopped at such a cliff.  The level depends only on the constants, so an interrupted
-    fit resumes to the same numbers.  Without a ``key`` (:meth:`predictor`), the step is
-    sized for the paper's sand, statically.
+    that moves to stiffer sand moves up the ladder (a recompilation, made a level higher than
+    it needs so that the next trials reuse it, :meth:`headroom_key`) and never ends a run
+    early; any compilation whose levels cover a trial serves it (:meth:`covering_key`).  Before,
+    the step itself was sized for the level: the predictions then jumped where the constants
+    crossed a level (at 4 and 7 cells per radius extrapolated, by 2.5 % on the flat nose's
+    400 m/s rows where A crosses 437 m/s), and the fit stopped at such a cliff.  Without a
+    ``key`` (:meth:`predictor`), the step is sized for the paper's sand, statically.
 
-    The output interval is the whole number of steps closest to 1 µs (at the level's step),
-    instead of the step being rounded down to a divisor of 1 µs (at 4 cells per radius and 200 m/s: 384 ns, where the rounding gave 333).  The longer
-    the step, the closer the coarse forces are to converged: every step's
-    particle-to-grid-to-particle transfer smooths the velocity field a little, a numerical
-    viscosity ~ h²/dt.  At 4 cells per radius (flat nose, 200 m/s) the quasi-steady force grows from 57 to 105 kN as the step shrinks from 750 to 77 ns, and with
-    PIC transfers from 260 to 575 kN between 500 and 125 ns; the contact, the soil's
-    hysteresis and the artificial viscosity are not the cause (``benchmarks/README.md``).  At
-    ``cfl`` 0.7 the nine demo tests at the truth are half as far from the data (χ² 1205
-    against 2292 at 4 cells per radius, 193 against 352 at 7).  It is not the default because
-    the trial soil's bound does not hold: a flat nose's impact shock overshoots (2.2 × the 1D
-    shock stress at 7 cells per radius, 400 m/s, the 4 cells per radius answer's constants),
-    the soil keeps the density it reached, and its relief waves then take the CFL number to
-    1.6 × ``cfl`` (1.8 × at 16 cells per radius; 1.1-1.5 × for the paper's sand at 7-16).  At
-    ``cfl`` 0.7 the demo's 7 cells per radius stage went unstable at the 4 cells per radius
-    answer.  At 0.5 the worst measured case reaches 0.91: stable, with little margin.
+    The record is sampled every whole number of steps closest to 1 µs for the paper's sand at
+    the batch's velocity, the same number on every level, and the step is exactly ``cfl`` of the
+    trial soil's limit, not rounded down to a divisor of 1 µs.  The longer the step, the closer
+    the coarse forces are to converged: every step's particle-to-grid-to-particle transfer
+    smooths the velocity field a little, a numerical viscosity ~ h²/dt.  At 4 cells per radius
+    (flat nose, 200 m/s) the quasi-steady force grows from 57 to 105 kN as the step shrinks from
+    750 to 77 ns, and with PIC transfers from 260 to 575 kN between 500 and 125 ns; the contact,
+    the soil's hysteresis and the artificial viscosity are not the cause
+    (``benchmarks/README.md``).  At ``cfl`` 0.7 the nine demo tests at the truth are half as far
+    from the data (χ² 1205 against 2292 at 4 cells per radius, 193 against 352 at 7, measured
+    with the level's step).  It is not the default because the trial soil's bound does not hold:
+    a flat nose's impact shock overshoots (2.2 × the 1D shock stress at 7 cells per radius,
+    400 m/s, soft constants n 1.668, A 221, α 0.382), the soil keeps the density it reached,
+    and its relief waves then take the largest CFL number, as a multiple of ``cfl``, at 400 m/s
+    to 1.35, 1.76 and 2.00 at 4, 7 and 16 cells per radius with those constants (1.05, 1.27 and
+    1.50 with the paper's; ``benchmarks/time_step.py --parts cfl``).  At 0.5 the demo's
+    resolutions stay below 0.9, but the soft constants at 16 cells per radius reach 1.00: such a
+    run is flagged unstable and the fit names it and rejects the step.
 
     A flat nose's edge is rounded by a quarter circle of ``flat_edge_fillet`` (default 0.5)
     grid cells, :func:`jaxpen.bodies.rounded_flat_nose`.  The fillet shrinks with the cell, so
