@@ -25,8 +25,8 @@ start 30 % off, two stages each start from the previous answer (:mod:`calibrate.
 Why extrapolated: the forces converge at about order 2 between 4 and 7 cells per radius, the
 flat nose's too now that the model rounds its edge by half a cell (calibrate.MPMModel).  At the
 true constants the extrapolated model is as close to the data as the 16 cells per radius runs
-that made them, and the fit now converges to its minimum, where the truth's loss is the
-answer's to 0.1 % (benchmarks/README.md, eighth session).  Its discretisation uncertainty is
+that made them, and the fit now reaches the floor of its loss, where the truth's loss lies within
+1 % of the answer's (benchmarks/README.md, eighth session).  Its discretisation uncertainty is
 how far the fitted constants move if the order were 1 instead (docs/calibration.md).
 ``--no-extrapolate`` runs the plain chain instead: 4 cells per radius (four iterations), then 7
 cells per radius alone, whose discretisation uncertainty is the shift between the two.
