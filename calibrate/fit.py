@@ -143,9 +143,9 @@ class _Evaluator:
     def residuals_and_difference_jacobian(self, u, step: float):
         """Residuals at ``u`` and their forward-difference Jacobian, ``(J)_ij = (r_i(u + step
         e_j) - r_i(u)) / step`` (a step away from the usable soils' edge is taken backwards):
-        one forward evaluation per constant, all through one compilation that covers every
-        point.  A secant over a finite ``step`` (in ``u``, log / logit units) smooths over
-        the particle method's roughness in the constants, which a local derivative sees."""
+        one forward evaluation per constant (``step`` in ``u``, log / logit units), all
+        through one compilation that covers every point, where ``jacfwd`` costs a compilation
+        of its own and 2-4 forward runs per constant."""
         u = np.asarray(u, dtype=float)
         points, steps = [], []
         for j in range(len(u)):
