@@ -84,12 +84,6 @@ def _compiled(tests, model, space, key=None):
     return _COMPILED[cache_key]
 
 
-def _model_label(model) -> str:
-    label = getattr(model, "label", None)
-    res = getattr(model, "resolution", None)
-    return label or model.name + (f" at {res} cells/R" if res is not None else "")
-
-
 class _Evaluator:
     """Residuals and Jacobian at a concrete ``u`` (NumPy in, NumPy out), each through the
     compilation for the model's static key at ``u`` (for the MPM model: the time step of the
@@ -148,9 +142,9 @@ class _Evaluator:
         of its own and 2-4 forward runs per constant."""
         u = np.asarray(u, dtype=float)
         points, steps = [], []
-        for j in range(len(u)):
-            h = step if not self.soil_problems(u + step * np.eye(len(u))[j]) else -step
-            points.append(u + h * np.eye(len(u))[j])
+        for e in np.eye(len(u)):
+            h = step if not self.soil_problems(u + step * e) else -step
+            points.append(u + h * e)
             steps.append(h)
         keys = [self._key(p) for p in [u] + points]
         key = self.model.covering_key(keys)
@@ -377,6 +371,16 @@ DIFFERENCE_STEP = 0.01
 _MAX_REFUSALS = 30
 
 
+def _scaled_jacobian(J, tests, r, r_other):
+    """Another model's Jacobian ``J`` scaled row by row to this model's forces, ``F / F_other``
+    (from the residuals ``r`` and ``r_other`` of both at the same constants): the same relative
+    sensitivities."""
+    y, s = np.asarray(tests.values), np.asarray(tests.uncertainties)
+    ratio = (y - s * r) / (y - s * np.asarray(r_other))
+    ok = np.isfinite(ratio) & (ratio > 0)
+    return J * np.where(ok, ratio, 1.0)[:, None]
+
+
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None,
             J0_residuals=None, difference_step=None, difference_ev=None, **__):
@@ -401,22 +405,21 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         raise ValueError("the starting constants are not a usable soil: " + unusable[0])
     if broyden and "J" in state:
         r, J = np.asarray(state["r"], dtype=float), np.asarray(state["J"], dtype=float)
-    elif broyden and difference_step is not None and difference_ev is None:
-        report.warn(f"  the starting Jacobian by forward differences: {len(u) + 1} forward "
-                    "evaluations")
-        r, J = ev.residuals_and_difference_jacobian(u, difference_step)
-    elif broyden and (J0 is not None or difference_ev is not None):
-        if difference_ev is not None:
-            report.warn(f"  the starting Jacobian by forward differences of "
-                        f"{_model_label(difference_ev.model)}: {len(u) + 1} forward runs of it, "
-                        "scaled to this model's forces")
-            J0_residuals, J0 = difference_ev.residuals_and_difference_jacobian(u, difference_step)
+    elif broyden and difference_step is not None:
+        source = ev if difference_ev is None else difference_ev
+        report.warn(f"  the starting Jacobian by forward differences of {source.model.label}: "
+                    f"{len(u) + 1} forward runs"
+                    + ("" if source is ev else " of it, scaled to this model's forces"))
+        r_source, J = source.residuals_and_difference_jacobian(u, difference_step)
+        if source is not ev:
+            r = ev.residuals(u)
+            J = _scaled_jacobian(J, ev.tests, r, r_source)
+        else:
+            r = r_source
+    elif broyden and J0 is not None:
         r, J = ev.residuals(u), J0
-        if J0_residuals is not None:  # J0's model's residuals at u: scale by F_new / F_old
-            y, s = np.asarray(ev.tests.values), np.asarray(ev.tests.uncertainties)
-            ratio = (y - s * r) / (y - s * J0_residuals)
-            ok = np.isfinite(ratio) & (ratio > 0)
-            J = J0 * np.where(ok, ratio, 1.0)[:, None]
+        if J0_residuals is not None:
+            J = _scaled_jacobian(J0, ev.tests, r, J0_residuals)
     else:
         r, J = ev.residuals_and_jacobian(u)
     if broyden:

@@ -70,6 +70,13 @@ class Model(abc.ABC):
     #: the soil models it can predict with (``None``: any :class:`AbstractSoil`)
     soil_models: tuple[type, ...] | None = None
 
+    @property
+    def label(self) -> str:
+        """The model's short name, with its resolution if it has one (``"mpm4"``): a stage's
+        name and folder."""
+        res = getattr(self, "resolution", None)
+        return self.name + (f"{res}" if res is not None else "")
+
     @classmethod
     def predicts_with(cls, soil: AbstractSoil) -> bool:
         """Whether this model can predict with ``soil``'s model."""
@@ -433,8 +440,9 @@ class MPMModel(Model):
         """``key`` one rung higher for every velocity: the compilation a fit makes when it
         needs a new one, so that the next trials (a stiffer or softer soil moves the rungs of
         some velocities by one) reuse it.  It costs each run up to ``wave_speed_ratio`` - 1
-        more steps (the record's overrun past the test's end); a compilation costs 10-20 runs'
-        time at 4 and 7 cells per radius."""
+        more steps (the record's overrun past the test's end): in the demo about 5 s per
+        evaluation of its 4 and 7 cells per radius pair, where a recompilation took about
+        55 s."""
         if not isinstance(key, tuple):
             return key
         return tuple((v, self._level(self._rung(level) + 1)) for v, level in key)

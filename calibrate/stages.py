@@ -84,11 +84,7 @@ class Stage:
 
     @property
     def name(self) -> str:
-        label = getattr(self.model, "label", None)
-        if label is not None:
-            return label
-        res = getattr(self.model, "resolution", None)
-        return self.model.name + (f"{res}" if res is not None else "")
+        return self.model.label
 
 
 @dataclasses.dataclass

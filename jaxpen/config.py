@@ -160,9 +160,11 @@ def max_wave_speed(config: SimConfig) -> float:
     return default_max_wave_speed(config.max_velocity)
 
 
-def cfl_time_step(config: SimConfig) -> float:
-    """Largest stable step of the static estimate, ``cfl · h / (c_max + max_velocity)``, s."""
-    return config.cfl * config.h / (max_wave_speed(config) + config.max_velocity)
+def cfl_time_step(config: SimConfig, wave_speed=None):
+    """The step ``cfl · h / (c + max_velocity)``, s, for the wave speed ``c`` (m/s; a number or
+    a traced array); default the static estimate :func:`max_wave_speed` of ``config``."""
+    c = max_wave_speed(config) if wave_speed is None else wave_speed
+    return config.cfl * config.h / (c + config.max_velocity)
 
 
 class Layout(NamedTuple):

@@ -211,13 +211,13 @@ def time_step(config: SimConfig, params: AbstractSoil) -> Array:
     differentiable in the constants.  The latter is at least the layout's step when
     ``config.wave_speed`` bounds ``c`` (checked before a concrete run), so the run's
     ``layout(config)`` step count then covers at least ``config.duration``."""
-    lay = layout(config)
     dtype = jnp.dtype(config.dtype)
     if not config.soil_time_step:
-        return jnp.asarray(lay.dt, dtype)
+        return jnp.asarray(layout(config).dt, dtype)
     from .analytic import wave_speed
+    from .config import cfl_time_step
     c = wave_speed(jnp.asarray(config.max_velocity, dtype), params)
-    return (config.cfl * lay.h / (c + config.max_velocity)).astype(dtype)
+    return cfl_time_step(config, c).astype(dtype)
 
 
 _METERS: dict = {}

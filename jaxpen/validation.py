@@ -332,7 +332,7 @@ def _time_step_problem(config, params) -> str | None:
         return None  # a batch of constants (vmap): checked member by member elsewhere
     lay = layout(config)
     if config.soil_time_step:
-        from .config import max_wave_speed as bound_of
+        from .config import cfl_time_step, max_wave_speed as bound_of
         c = max_wave_speed(config.max_velocity, params)
         bound = bound_of(config)
         if c > bound * (1.0 + 1e-6):
@@ -340,7 +340,7 @@ def _time_step_problem(config, params) -> str | None:
                     f"{bound:.0f} m/s that config.wave_speed sizes the number of steps for: "
                     f"with soil_time_step the run would end before config.duration; set "
                     f"config.wave_speed >= {c:.0f} (jaxpen.analytic.max_wave_speed)")
-        dt = config.cfl * lay.h / (c + config.max_velocity)
+        dt = cfl_time_step(config, c)
         reach = config.max_velocity * lay.n_out * lay.steps_per_output * dt + 4 * lay.h
         if reach > config.soil_depth:
             return (f"with soil_time_step these soil constants take steps of {dt:.3g} s, "
