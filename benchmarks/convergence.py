@@ -16,17 +16,22 @@ flat run also reports the largest 1 µs output sample over the exact uniaxial fo
 early history (first 10 µs).
 
 ``--budget`` switches one candidate error source at a time at the budget resolutions and
-prints the change of each force.
+prints the change of each force.  ``--cfls`` measures each force against the time step at each
+of ``--resolutions`` (step independence).  ``--transfer`` picks the particle-grid transfer
+(``apic``, ``pic``, ``flip:0.95``, ``fmpm:K``); ``--dtype float32`` runs at the calibration's
+precision.
 
     .venv/bin/python benchmarks/convergence.py                           # default contact
     .venv/bin/python benchmarks/convergence.py --contact band            # the node-band contact
     .venv/bin/python benchmarks/convergence.py --budget --resolutions 6,12
     .venv/bin/python benchmarks/convergence.py --json out.json           # machine-readable
+    .venv/bin/python benchmarks/convergence.py --transfer fmpm:16 --cfls 0.5,0.25,0.1 --resolutions 6
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -58,7 +63,8 @@ BUDGET = {
     "contact: penalty, half-size 0 (centres)": dict(contact=jaxpen.ParticlePenalty(half_size=0.0)),
     "viscosity halved (0.25, 1.0)": dict(viscosity_linear=0.25, viscosity_quadratic=1.0),
     "viscosity off": dict(viscosity_linear=0.0, viscosity_quadratic=0.0),
-    "transfer: PIC/FLIP 0.95": dict(apic=False),
+    "transfer: PIC/FLIP 0.95": dict(transfer=jaxpen.PICFLIP(0.95)),
+    "transfer: FMPM(3)": dict(transfer=jaxpen.FMPM(3)),
     "particles per cell 3x3": dict(particles_per_cell=3),
     "volumetric: per particle (no mean dilatation)": dict(volumetric="particle"),
     "corner: flat edge rounded, radius h (flat only)": dict(corner_fillet=1.0),
@@ -67,9 +73,27 @@ BUDGET = {
 }
 
 
+def parse_transfer(text):
+    """``apic``, ``pic``, ``flip:F`` or ``fmpm:K`` -> a jaxpen transfer."""
+    name, _, arg = text.partition(":")
+    if name == "apic":
+        return jaxpen.APIC()
+    if name == "pic":
+        return jaxpen.PICFLIP(0.0)
+    if name == "flip":
+        return jaxpen.PICFLIP(float(arg or 0.95))
+    if name == "fmpm":
+        return jaxpen.FMPM(int(arg or 3))
+    raise argparse.ArgumentTypeError(f"unknown transfer {text!r}: apic, pic, flip:F or fmpm:K")
+
+
+DTYPE = ["float64"]
+
+
 def _run(cfg, velocity, friction=0.0):
     """Compile, then run once; returns (Result, compile s, run wall s, run CPU s)."""
-    dtype = np.float64
+    dtype = np.dtype(DTYPE[0])
+    cfg = dataclasses.replace(cfg, dtype=DTYPE[0])
     args = (cfg, jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, dtype), PARAMS),
             jax.numpy.asarray(velocity, dtype), jax.numpy.asarray(friction, dtype),
             jax.numpy.zeros((), jax.numpy.int32))  # the progress meter's ticket (none)
@@ -141,8 +165,31 @@ SERIES = [("flat_qs", "flat 276 m/s, quasi-steady (kN)"),
           ("cone_cx", "cone 2β = 60°, 225 m/s, k = 0.3, quasi-steady Cx")]
 
 
+def step_study(args):
+    """Each force against the time step (cfl) at each resolution."""
+    keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
+    out = {}
+    for c in args.resolutions:
+        rows = {}
+        for cfl in args.cfls:
+            rows[cfl], cost = measure(c, {"contact": CONTACTS[args.contact],
+                                          "transfer": args.transfer, "cfl": cfl})
+            cpu = sum(v[2] for v in cost.values())
+            print(f"{c} cells/R cfl {cfl:g}: " + ", ".join(f"{k} {rows[cfl][k]:.4g}" for k in keys)
+                  + f"  (run CPU {cpu:.1f} s)", flush=True)
+        ref = rows[args.cfls[0]]
+        print(f"\n{c} cells/R, {args.transfer!r}: change against cfl {args.cfls[0]:g}")
+        print("| cfl | " + " | ".join(keys) + " |\n" + "|---" * (len(keys) + 1) + "|")
+        for cfl in args.cfls:
+            print(f"| {cfl:g} | " + " | ".join(
+                (f"{rows[cfl][k] - ref[k]:+.2f} pt" if k == "piston"
+                 else f"{(rows[cfl][k] / ref[k] - 1) * 100:+.1f}%") for k in keys) + " |")
+        out[str(c)] = {str(cfl): v for cfl, v in rows.items()}
+    return out
+
+
 def convergence(args):
-    overrides = {"contact": CONTACTS[args.contact]}
+    overrides = {"contact": CONTACTS[args.contact], "transfer": args.transfer}
     rows = {}
     costs = {}
     for c in args.resolutions:
@@ -215,13 +262,13 @@ def budget(args):
     result = {}
     keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
     for c in args.resolutions:
-        base, _ = measure(c, {"contact": base_contact})
+        base, _ = measure(c, {"contact": base_contact, "transfer": args.transfer})
         result[(c, "baseline")] = base
         print(f"{c} cells/R baseline: " + ", ".join(f"{k} {base[k]:.4g}" for k in keys), flush=True)
         for name, ov in BUDGET.items():
             if ov.get("contact") == base_contact:
                 continue
-            vals, _ = measure(c, {"contact": base_contact, **ov})
+            vals, _ = measure(c, {"contact": base_contact, "transfer": args.transfer, **ov})
             result[(c, name)] = vals
             print(f"{c} cells/R {name}: " + ", ".join(
                 f"{k} {(vals[k] / base[k] - 1) * 100 if k != 'piston' else vals[k] - base[k]:+.1f}"
@@ -250,6 +297,11 @@ def main():
                     type=lambda s: [int(x) for x in s.split(",")])
     ap.add_argument("--contact", default="penalty", choices=sorted(CONTACTS))
     ap.add_argument("--budget", action="store_true", help="switch one error source at a time")
+    ap.add_argument("--transfer", default=jaxpen.APIC(), type=parse_transfer,
+                    help="particle-grid transfer: apic (default), pic, flip:F, fmpm:K")
+    ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
+                    help="step study: these cfl values at each resolution")
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--json", help="write the numbers to this file")
     ap.add_argument("--table", metavar="JSON", help="re-print the table of an earlier --json run")
     args = ap.parse_args()
@@ -261,7 +313,14 @@ def main():
         return
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
-    out = budget(args) if args.budget else convergence(args)
+    DTYPE[0] = args.dtype
+    print(f"transfer {args.transfer!r}, {args.dtype}", flush=True)
+    if args.budget:
+        out = budget(args)
+    elif args.cfls:
+        out = step_study(args)
+    else:
+        out = convergence(args)
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as fh:

@@ -85,11 +85,11 @@ def part_parts():
          (4, 6, 13)),
         ("per-particle density rate", dict(volumetric="particle"), PAPER,
          (4, 6, 13)),
-        ("PIC/FLIP 0.95", dict(apic=False), PAPER, (4, 6, 13)),
+        ("PIC/FLIP 0.95", dict(transfer=jaxpen.PICFLIP(0.95)), PAPER, (4, 6, 13)),
         ("alpha = 0.05", {}, PAPER.replace(alpha=0.05), (4, 13)),
         ("G = 1 MPa", {}, PAPER.replace(G=1e6), (4, 13)),
         ("no hysteresis", {}, LoadingBothWays(), (2, 8)),
-        ("pure PIC", dict(apic=False, flip=0.0), PAPER, (2, 8)),
+        ("pure PIC", dict(transfer=jaxpen.PICFLIP(0.0)), PAPER, (2, 8)),
     ]
     for label, overrides, params, steps in variants:
         cells = []

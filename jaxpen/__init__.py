@@ -9,6 +9,8 @@ The public API; everything else lives in private or topical modules:
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
   :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.contact`;
+* particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
+  :class:`PICFLIP`, :class:`FMPM`, :mod:`jaxpen.transfer`;
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; analytic relations and the exact shock:
   :mod:`jaxpen.analytic`; the 1D verification column: :mod:`jaxpen.column`;
@@ -31,11 +33,12 @@ from .simulation import Result, UnstableRunError, simulate
 from .soil import SandParams
 from .soil_model import AbstractSoil, load_soil
 from .tabulated_soil import TabulatedSoil
+from .transfer import APIC, FMPM, PICFLIP, AbstractTransfer
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
     "SimConfig", "Outputs", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
-    "NodeBandContact", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
+    "NodeBandContact", "AbstractTransfer", "APIC", "PICFLIP", "FMPM", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
     "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",
 ]

@@ -18,6 +18,7 @@ import numpy as np
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .contact import AbstractContact, ParticlePenalty
+from .transfer import APIC, AbstractTransfer
 
 __all__ = ["SimConfig", "Outputs"]
 
@@ -96,8 +97,8 @@ class SimConfig(eqx.Module):
             unloading bulk modulus is ~100 × G); ``"particle"``: each particle's own.
         mass_floor: a node lighter than ``mass_floor · h³`` (kg/rad with h in m) is empty and
             takes no velocity; the default 1e-9 is ~1e-12 of a full node's mass.
-        apic: APIC transfers if True, else a PIC/FLIP blend with weight ``flip``.
-        flip: FLIP fraction when ``apic`` is False.
+        transfer: the particle–grid velocity transfer, an :class:`~jaxpen.AbstractTransfer`
+            (default :class:`~jaxpen.APIC`; :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
         dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
         outputs: what a run records besides its force history (:class:`Outputs`: the
             contact-pressure profile, particle snapshots); default none.
@@ -124,8 +125,7 @@ class SimConfig(eqx.Module):
     contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
     volumetric: str = eqx.field(static=True, default="cell")
     mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
-    apic: bool = eqx.field(static=True, default=True)
-    flip: float = eqx.field(static=True, default=0.95, converter=_static_float)
+    transfer: AbstractTransfer = eqx.field(static=True, default=APIC())
     dtype: str = eqx.field(static=True, default="float64")
     outputs: Outputs = eqx.field(static=True, default=Outputs())
 

@@ -167,7 +167,7 @@ def check_friction(friction) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 _FLOAT_FIELDS = ("container_radius", "soil_depth", "headroom", "duration", "output_interval",
-                 "max_velocity", "cfl", "viscosity_linear", "viscosity_quadratic", "flip")
+                 "max_velocity", "cfl", "viscosity_linear", "viscosity_quadratic")
 
 
 def _travel_problem(config, v_min) -> str | None:
@@ -239,8 +239,12 @@ def config_problems(config, velocity=None) -> list[str]:
         problems.append(f"cfl must lie in (0, 1] (got {config.cfl:g})")
     if config.viscosity_linear < 0 or config.viscosity_quadratic < 0:
         problems.append("artificial-viscosity coefficients must be >= 0")
-    if not 0 <= config.flip <= 1:
-        problems.append(f"flip must lie in [0, 1] (got {config.flip:g})")
+    from .transfer import AbstractTransfer
+    if not isinstance(config.transfer, AbstractTransfer):
+        problems.append(f"transfer must be a jaxpen transfer (APIC(), PICFLIP(flip=0.95), "
+                        f"FMPM(order=3)), got {config.transfer!r}")
+    else:
+        problems.extend(config.transfer.problems())
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
     from .contact import AbstractContact, ParticlePenalty

@@ -68,7 +68,10 @@ def test_non_finite_config_fields(field, value):
 
 
 def test_flip_and_particles_per_cell_ranges():
-    refused(r"flip must lie in \[0, 1\]", dataclasses.replace(TINY, flip=2.0))
+    refused(r"flip=...\) must lie in \[0, 1\]",
+            dataclasses.replace(TINY, transfer=jaxpen.PICFLIP(flip=2.0)))
+    refused(r"order=...\) must be a whole number", dataclasses.replace(TINY, transfer=jaxpen.FMPM(order=0)))
+    refused(r"transfer must be a jaxpen transfer", dataclasses.replace(TINY, transfer="apic"))
     refused(r"particles_per_cell must be an integer in \[1, 8\]",
             dataclasses.replace(TINY, particles_per_cell=0))
 

@@ -1,11 +1,12 @@
-"""The one pure step function of the axisymmetric MPM (USL, APIC or PIC/FLIP).
+"""The one pure step function of the axisymmetric MPM (USL; the transfer is swappable).
 
 Per step: the particle phase of the contact (forces on the particles that touch the body),
 particle-to-grid (mass, momentum, internal and contact force: one scatter), grid update with
 slip walls and the axis condition, the grid phase of the contact, grid-to-particle (velocity,
 velocity gradient, hoop rate), then the soil update at the particles (density, history,
 pressure, deviator, artificial viscosity) and the drive.  The contact treatment is the
-swappable ``config.contact`` (:mod:`jaxpen.contact`).
+swappable ``config.contact`` (:mod:`jaxpen.contact`), the velocity transfer the swappable
+``config.transfer`` (:mod:`jaxpen.transfer`).
 """
 
 from __future__ import annotations
@@ -88,7 +89,8 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         f_z = f_z + loads.force[:, 1, None, None] * w
     m = P.mass[:, None, None] * w
     vr_p, vz_p = P.v[:, 0, None, None], P.v[:, 1, None, None]
-    if config.apic:
+    transfer = config.transfer
+    if transfer.affine:
         C = P.C
         dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
         vr_p = vr_p + C[:, 0, 0, None, None] * dxr + C[:, 0, 1, None, None] * dxz
@@ -106,8 +108,22 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     # Empty nodes (a node mass ~ rho h^2 r ~ 1e3 h^3 kg/rad; the default floor is 1e-12 of it).
     active = g_m > config.mass_floor * h**3
     inv_m = jnp.where(active, 1.0 / jnp.where(active, g_m, 1.0), 0.0)
-    v_r = (grid[:, 1] + dt * grid[:, 3]) * inv_m
-    v_z = (grid[:, 2] + dt * grid[:, 4]) * inv_m
+    # The start velocity keeps the axial walls' inflow (FLIP reads the walls' change of it);
+    # both walls act on the updated velocity below.
+    fixed = jnp.stack([fix_r, jnp.zeros_like(fix_z)], axis=-1)
+    r_signs = jnp.asarray([-1.0, 1.0], dtype)
+
+    def round_trip(v_nodal):
+        # S+S v: the nodal field read at the particles, scattered back mass-weighted.
+        at_nodes = g2p(lay, base, v_nodal.reshape(lay.rows, lay.cols, 2), r_signs)
+        v_p = jnp.einsum("nab,nabk->nk", w, at_nodes)
+        back = p2g(lay, base, m[..., None] * v_p[:, None, None, :], r_signs)
+        return jnp.where(fixed, 0.0, back.reshape(n_nodes, 2) * inv_m[:, None])
+
+    lumped = jnp.where(fixed, 0.0, grid[:, 1:3] * inv_m[:, None])
+    start = transfer.grid_velocity(lumped, round_trip)
+    v_r = start[:, 0] + dt * grid[:, 3] * inv_m
+    v_z = start[:, 1] + dt * grid[:, 4] * inv_m
     v_r = jnp.where(fix_r, 0.0, v_r)
     v_z = jnp.where(fix_z, 0.0, v_z)
 
@@ -144,15 +160,15 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     # --- grid to particle ------------------------------------------------------------------
     fields = [vc_r, vc_z]
     signs = [-1.0, 1.0]
-    if not config.apic:
-        fields += [jnp.where(fix_r, 0.0, grid[:, 1] * inv_m), grid[:, 2] * inv_m]
+    if transfer.needs_start_velocity:
+        fields += [start[:, 0], start[:, 1]]
         signs += [-1.0, 1.0]
     nodal = jnp.stack(fields, axis=-1).reshape(lay.rows, lay.cols, len(fields))
     g = g2p(lay, base, nodal, jnp.asarray(signs, dtype))
     # Every particle quantity read from the grid is a weighted sum over the 3 x 3 stencil:
     # form them all in ONE reduction (kernels x fields) instead of a reduction per sum.
     kernels = [w, dNr, dNz]
-    if config.apic:
+    if transfer.affine:
         dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
         kernels += [w * dxr, w * dxz]
     n_p = w.shape[0]
@@ -161,13 +177,12 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     v_pic = sums[:, 0, :2]
     L = jnp.swapaxes(sums[:, 1:3, :2], 1, 2)  # L[i, j] = d v_i / d x_j
     hoop = v_pic[:, 0] / P.x[:, 0]
-    if config.apic:
+    v_new = transfer.particle_velocity(
+        P.v, v_pic, sums[:, 0, 2:4] if transfer.needs_start_velocity else None)
+    if transfer.affine:
         kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
         C_new = kinv * jnp.swapaxes(sums[:, 3:5, :2], 1, 2)
-        v_new = v_pic
     else:
-        dv = v_pic - sums[:, 0, 2:4]
-        v_new = config.flip * (P.v + dv) + (1.0 - config.flip) * v_pic
         C_new = P.C
     x_new = P.x + dt * v_pic
     r_max = lay.n_r * h

@@ -1,0 +1,154 @@
+"""How the velocity field travels particle → grid → particle: one interface, three schemes.
+
+A transfer is a static, hashable :class:`AbstractTransfer` held by ``SimConfig.transfer``.  The
+step asks it three things:
+
+* whether the particles carry an affine velocity matrix ``C`` (:attr:`~AbstractTransfer.affine`:
+  APIC's momentum scatter and gather);
+* the grid velocity the step starts from (:meth:`~AbstractTransfer.grid_velocity`), given the
+  lumped-mass velocity ``p_i / m_i`` and the mass-weighted round trip ``S⁺S`` (grid → particles
+  → grid) as an operator;
+* the particles' new velocity (:meth:`~AbstractTransfer.particle_velocity`) from the updated
+  grid velocity read at the particles.
+
+Every lumped-mass transfer loses kinetic energy at each round trip, ``Σ_p m_p |V_p − (S v)_p|²``,
+whatever the step (Love & Sulsky 2006), so the loss per unit time grows as the step shrinks.
+:class:`APIC` keeps each particle's affine part, :class:`PICFLIP` blends the dissipative PIC
+with the noisy, nearly lossless FLIP, and :class:`FMPM` replaces the lumped mass by a truncated
+series for the consistent mass matrix (Nairn & Hammerquist 2021, the grid side of XPIC(k)):
+``M⁻¹ ≈ Σ_{l=1..k} (I − S⁺S)^{l−1} m_L⁻¹``, one extra round trip per order, ``k = 1`` being PIC.
+
+Shapes: nodal velocities are ``(n_nodes, 2)`` as ``(v_r, v_z)``, m/s; particle velocities
+``(N, 2)``.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Callable
+
+import equinox as eqx
+
+__all__ = ["AbstractTransfer", "APIC", "PICFLIP", "FMPM"]
+
+
+class AbstractTransfer(eqx.Module):
+    """The particle–grid velocity transfer of the MPM step (static: a change recompiles)."""
+
+    @property
+    @abc.abstractmethod
+    def affine(self) -> bool:
+        """True when the particles carry APIC's affine matrix ``C`` (1/s) through the transfer."""
+
+    @property
+    def needs_start_velocity(self) -> bool:
+        """True when :meth:`particle_velocity` reads the start-of-step grid velocity (FLIP)."""
+        return False
+
+    def grid_velocity(self, lumped, round_trip: Callable):
+        """The grid velocity the step starts from, m/s, (n_nodes, 2).
+
+        Args:
+            lumped: the lumped-mass velocity ``p_i / m_i`` (zero at empty nodes and, in r, on
+                the axis and the side wall).
+            round_trip: ``v ↦ S⁺S v``: read a nodal field at the particles and scatter it back
+                mass-weighted (``Σ_p S_ip m_p (S v)_p / m_i``), zero where ``lumped`` is.
+        """
+        del round_trip
+        return lumped
+
+    @abc.abstractmethod
+    def particle_velocity(self, old, new, start):
+        """The particles' velocity after the step, m/s, (N, 2).
+
+        Args:
+            old: their velocity before it.
+            new: the updated grid velocity read at the particles.
+            start: the start-of-step grid velocity read at them (``None`` unless
+                :attr:`needs_start_velocity`).
+        """
+
+    def problems(self) -> list[str]:
+        """What is wrong with this transfer's fields, each saying how to fix it (empty if fine)."""
+        return []
+
+
+class APIC(AbstractTransfer):
+    """Affine particle-in-cell (Jiang et al. 2015): each particle carries ``v`` and ``C`` and the
+    grid keeps every affine velocity field exactly; what is not affine over a cell is still
+    smoothed at every round trip."""
+
+    @property
+    def affine(self) -> bool:
+        return True
+
+    def particle_velocity(self, old, new, start):
+        del old, start
+        return new
+
+
+class PICFLIP(AbstractTransfer):
+    """A blend of PIC (``flip = 0``: the grid velocity, most dissipative) and FLIP (``flip = 1``:
+    the particle's own velocity plus the grid's change, nearly lossless but noisy).
+
+    Attributes:
+        flip: FLIP fraction in [0, 1].
+    """
+
+    flip: float = eqx.field(static=True, default=0.95, converter=float)
+
+    @property
+    def affine(self) -> bool:
+        return False
+
+    @property
+    def needs_start_velocity(self) -> bool:
+        return self.flip > 0.0
+
+    def particle_velocity(self, old, new, start):
+        if self.flip == 0.0:
+            return new
+        return self.flip * (old + new - start) + (1.0 - self.flip) * new
+
+    def problems(self) -> list[str]:
+        if not 0.0 <= self.flip <= 1.0:
+            return [f"PICFLIP(flip=...) must lie in [0, 1] (got {self.flip:g}): 0 is PIC, "
+                    f"1 is FLIP"]
+        return []
+
+
+class FMPM(AbstractTransfer):
+    """PIC from an approximate consistent-mass grid velocity (FMPM(k), Nairn & Hammerquist 2021).
+
+    The start-of-step grid velocity is ``Σ_{l=1..k} (I − S⁺S)^{l−1} p/m_L``: the truncated
+    series of the consistent mass matrix's inverse, so that the round trip of a field the grid
+    can represent approaches the identity as ``k`` grows and the per-step loss falls with it.
+    The particles then take the updated grid velocity (PIC), without FLIP's noise.
+
+    Attributes:
+        order: ``k >= 1``, the number of series terms; ``k - 1`` extra round trips per step.
+            ``order=1`` is PIC.
+    """
+
+    order: int = eqx.field(static=True, default=3)
+
+    @property
+    def affine(self) -> bool:
+        return False
+
+    def grid_velocity(self, lumped, round_trip):
+        term, total = lumped, lumped
+        for _ in range(self.order - 1):
+            term = term - round_trip(term)
+            total = total + term
+        return total
+
+    def particle_velocity(self, old, new, start):
+        del old, start
+        return new
+
+    def problems(self) -> list[str]:
+        if not (isinstance(self.order, int) and self.order >= 1):
+            return [f"FMPM(order=...) must be a whole number >= 1 (got {self.order!r}): 1 is "
+                    f"PIC, 3-5 the usual choice"]
+        return []

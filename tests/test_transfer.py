@@ -1,0 +1,167 @@
+"""The particle-grid transfers on a problem with a known energy history.
+
+Stress-free material ("dust") set moving by a smooth velocity bump away from every wall and
+from the body: with no force anywhere the exact motion is free streaming, so the kinetic energy
+is constant.  Whatever a transfer loses is its own dissipation, measured here per unit time
+against the step, through the solver's own step function.
+"""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxpen
+from jaxpen.mpm import Dynamic, init_state, step
+from jaxpen.soil_model import AbstractSoil
+
+from helpers import central_difference
+
+
+class Dust(AbstractSoil):
+    """No pressure and no strength at any density: the stress stays zero."""
+
+    rho0: float = 1000.0
+    G: float = 0.0
+
+    def loading_curve(self, rho):
+        return jnp.zeros_like(rho), jnp.zeros_like(rho)
+
+    def initial_history(self, rho):
+        return ()
+
+    def compress(self, rho, history):
+        return jnp.zeros_like(rho), jnp.zeros_like(rho), history
+
+    def relief_slope(self, rho_max):
+        return jnp.zeros_like(rho_max)
+
+    def yield_shear_stress(self, p):
+        return jnp.zeros_like(p)
+
+    def density_limit(self):
+        return jnp.asarray(1e9)
+
+
+BOX = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.01), cells_per_radius=8, container_radius=0.04,
+                       soil_depth=0.04, headroom=0.02, soil_time_step=True,
+                       viscosity_linear=0.0, viscosity_quadratic=0.0)
+T = 40e-6  # s: the bump moves 40 µm, a hundredth of a cell
+STEPS = (10, 40)  # steps over T: the step cut 4x
+ROUND_TRIPS = 10
+
+
+def _bump(s, lo, hi):
+    u = jnp.clip((s - lo) / (hi - lo), 0.0, 1.0)
+    return jnp.sin(jnp.pi * u) ** 2, 2 * jnp.pi / (hi - lo) * jnp.sin(jnp.pi * u) * jnp.cos(
+        jnp.pi * u) * ((s > lo) & (s < hi))
+
+
+def _energy_history(transfer):
+    """Kinetic energy (J/rad) at the start, after the first step, after ``ROUND_TRIPS`` steps
+    and at T, for each entry of STEPS."""
+    cfg = dataclasses.replace(BOX, transfer=transfer)
+    soil = Dust()
+    state = init_state(cfg, soil, 0.0)
+    x = state.particles.x
+    fr, dfr = _bump(x[:, 0], 0.01, 0.03)
+    fz, dfz = _bump(x[:, 1], 0.01, 0.03)
+    v = jnp.stack([jnp.zeros_like(fr), 1.0 * fr * fz], axis=-1)  # m/s, a shearing bump
+    C = jnp.zeros_like(state.particles.C).at[:, 1, 0].set(dfr * fz).at[:, 1, 1].set(fr * dfz)
+    particles = eqx.tree_at(lambda p: (p.v, p.C), state.particles, (v, C))
+    # the body 15 mm above the free surface, at rest: no contact
+    drive = cfg.drive.init(jnp.asarray(0.0), jnp.asarray(-0.015))
+    state = eqx.tree_at(lambda s: (s.particles, s.drive), state, (particles, drive))
+
+    @jax.jit
+    def run(n):
+        dynamic = Dynamic(params=soil, friction=jnp.asarray(0.0), dt=T / n)
+        energy = lambda s: 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v**2, -1))  # noqa: E731
+        first = step(cfg, dynamic, state)
+        some = jax.lax.fori_loop(1, ROUND_TRIPS, lambda i, s: step(cfg, dynamic, s), first)
+        last = jax.lax.fori_loop(ROUND_TRIPS, n, lambda i, s: step(cfg, dynamic, s), some)
+        return energy(state), energy(first), energy(some), energy(last)
+
+    return {n: [float(e) for e in run(n)] for n in STEPS}
+
+
+TRANSFERS = {"APIC": jaxpen.APIC(), "PIC": jaxpen.PICFLIP(0.0), "FLIP": jaxpen.PICFLIP(1.0),
+             "FMPM(1)": jaxpen.FMPM(1), "FMPM(3)": jaxpen.FMPM(3), "FMPM(8)": jaxpen.FMPM(8)}
+
+
+@pytest.fixture(scope="module")
+def histories():
+    return {name: _energy_history(t) for name, t in TRANSFERS.items()}
+
+
+def _loss_rate(h, n):
+    """Energy lost per unit time after the first step, as a fraction of the initial energy per
+    second."""
+    e0, e1, _, en = h[n]
+    return (e1 - en) / e0 / (T - T / n)
+
+
+def test_no_transfer_creates_energy(histories):
+    for name, h in histories.items():
+        for n in STEPS:
+            assert all(b <= a * (1 + 1e-12) for a, b in zip(h[n], h[n][1:])), (name, n, h[n])
+
+
+def test_flip_without_forces_is_lossless(histories):
+    for n in STEPS:
+        e0, *_, en = histories["FLIP"][n]
+        assert abs(en / e0 - 1) < 1e-12
+
+
+def test_fmpm_of_order_one_is_pic(histories):
+    np.testing.assert_allclose(histories["FMPM(1)"][STEPS[0]], histories["PIC"][STEPS[0]],
+                               rtol=1e-12)
+
+
+def test_the_loss_per_round_trip_does_not_depend_on_the_step(histories):
+    """Love & Sulsky's identity: without forces a round trip's loss depends on the field, not on
+    the step, so ten steps of T/40 lose what ten steps of T/10 lose (the particles moving a
+    quarter as far is all that differs) ..."""
+    for name in ("APIC", "PIC", "FMPM(3)"):
+        e0, _, coarse, _ = histories[name][STEPS[0]]
+        _, _, fine, _ = histories[name][STEPS[1]]
+        assert abs(fine - coarse) < 0.02 * (e0 - coarse), (name, coarse, fine)
+
+
+def test_the_loss_per_unit_time_grows_as_the_step_shrinks(histories):
+    """... and the loss per unit time grows about as the number of steps (4x here), while the
+    loss per step is small (PIC's field is half gone within T, so its rate saturates)."""
+    for name in ("APIC", "FMPM(3)"):
+        ratio = _loss_rate(histories[name], STEPS[1]) / _loss_rate(histories[name], STEPS[0])
+        assert 3.0 < ratio < 4.5, (name, ratio)
+    pic = _loss_rate(histories["PIC"], STEPS[1]) / _loss_rate(histories["PIC"], STEPS[0])
+    assert pic > 1.5, pic
+
+
+def test_fmpm_loss_falls_with_its_order(histories):
+    n = STEPS[1]
+    rates = [_loss_rate(histories[k], n) for k in ("FMPM(1)", "FMPM(3)", "FMPM(8)")]
+    assert rates[0] > 10 * rates[1] > 0 and rates[1] > 10 * rates[2] > 0, rates
+    # APIC keeps the affine part, so it loses less than PIC but more than FMPM(8)
+    apic = _loss_rate(histories["APIC"], n)
+    assert rates[2] < apic < rates[0], (rates, apic)
+
+
+def test_gradient_through_fmpm_matches_central_differences():
+    """d(mean force)/dG through a penetration with the FMPM transfer (float64)."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.01,
+                           soil_depth=0.02, headroom=0.005, duration=4e-6,
+                           transfer=jaxpen.FMPM(3))
+    params = jaxpen.SandParams()
+
+    def mean_force(G):
+        return jnp.mean(jaxpen.simulate(cfg, params.replace(G=G), 200.0).force)
+
+    G0 = float(params.G)
+    exact = float(jax.jit(jax.grad(mean_force))(G0))
+    fd = float(central_difference(jax.jit(mean_force), G0, rel_step=1e-4))
+    assert np.isfinite(exact) and abs(exact / fd - 1) < 1e-4, (exact, fd)
+
