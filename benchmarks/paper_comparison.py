@@ -1,4 +1,4 @@
-"""The source paper's comparisons, measured side by side (never tuned): README table.
+"""The source paper's comparisons, measured side by side (never tuned): benchmarks/README.md.
 
     python benchmarks/paper_comparison.py [--cells-per-radius 10] [--json out.json]
 

@@ -1,11 +1,12 @@
 """How the resolved forces depend on the time step, and what limits the step (not a test).
 
-The seventh session's study (``benchmarks/README.md``), four parts:
+The study of ``benchmarks/README.md`` ("The time step"), in four parts:
 
 * ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
-  (``calibrate.MPMModel``, with the sharp flat edge of the study), at three steps, with one part of the scheme switched at a time:
-  contact (fixed spring frequency, node band), artificial viscosity, density rate, transfer
-  (PIC/FLIP, pure PIC), soil (almost no strength or shear modulus, no hysteresis).  What grows
+  (``calibrate.MPMModel``, with the sharp flat edge), at three steps, with one part of the
+  scheme switched at a time: contact (fixed spring frequency, node band), artificial
+  viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no strength or shear
+  modulus, no hysteresis).  What grows
   with the number of steps is the particle–grid transfer's smoothing.
 * ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).
 * ``cfl``: the largest CFL number a flat nose at 400 m/s reaches, as a multiple of the step's

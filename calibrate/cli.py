@@ -247,6 +247,7 @@ def main(argv=None) -> int:
     from .fit import fit
     from .state import StateMismatch
     from .model import MODELS, make_model
+    from .console import brief
     from .report import discretisation_notes, summary_table, write_report
 
     problems = _option_problems(args)
@@ -329,23 +330,28 @@ def main(argv=None) -> int:
     write_report(result, used, args.out, model=model, plots=not args.no_plots, staged=staged)
     if staged is not None:
         for st in staged.stages:
-            print(f"stage {st['name']}: {st['iterations']} iterations, {st['elapsed_s']:.0f} s")
+            print(f"stage {st['name']}: {st['iterations']} iterations, {st['elapsed_s']:.0f} s; "
+                  f"{brief(st['message'])}")
     chain_start = ({n: start.get(n, float(getattr(base, n))) for n in free}
                    if staged is not None else result.start)
-    print(summary_table(result, start=chain_start,
-                        discretisation=staged.discretisation if staged else None))
     if staged is not None and staged.discretisation is None:
         print("(one MPM resolution: give two, e.g. --resolution 4,6, for the discretisation "
               "uncertainty)")
     for line in discretisation_notes(staged):
         print(line)
-    print(f"{result.message}; loss {result.loss:.4g} after {result.iterations} iterations; "
-          f"results in {os.path.join(args.out, 'result.json')}")
+    print(f"{brief(result.message)}; loss {result.loss:.4g} after {result.iterations} "
+          "iterations")
     for d in result.undetermined:
         print(f"not determined by these data: {d['direction']}")
     for problem in result.params_soil.problems():
         print(f"jaxpen-calibrate: warning: the fitted constants are not a usable soil: {problem}",
               file=sys.stderr)
+    # the table last, then where the report is
+    print()
+    print(summary_table(result, start=chain_start,
+                        discretisation=staged.discretisation if staged else None))
+    print(f"report: {os.path.join(args.out, 'summary.md')} (with result.json"
+          + ("" if args.no_plots else " and the fit_*.png plots") + ")")
     return 0
 
 

@@ -1,6 +1,6 @@
 """Test data for calibration: reading and validating a CSV of measured quantities.
 
-One row per measured quantity (format in README.md, section Calibration):
+One row per measured quantity (README.md, "Calibrating your own measurements"):
 
 =================  ==========================================================================
 column             meaning

@@ -1,47 +1,24 @@
-"""`make demo`: calibration through the MPM solver itself, on synthetic data made by the solver
-at a finer resolution (a twin experiment), with both uncertainties of every constant.
+"""`make demo`: calibration through the MPM solver on synthetic data (a twin experiment), with
+both uncertainties of every constant.
 
-The data, ``calibrate/data/twin.csv`` (SYNTHETIC, NOT measurements; see its header): flat,
-hemisphere and 30° cone noses (R = 1 cm) at 200, 300 and 400 m/s, peak and quasi-steady forces
-(the cone: peak force and drag coefficient), made by the MPM solver at 16 cells per radius
-with the paper's constants and 4 % noise.
-
-What these data determine (``benchmarks/calibration_cost.py --identify``, the MPM model at 4
-cells per radius, all six constants): singular values of the Jacobian of the normalised
-residuals w.r.t. ln(constants) 147 (mostly n with alpha: the quasi-steady forces), 72 (B with
-A: the peaks), 23, 16, 11 and 0.77 (M alone).  So M is not determined; n, A, B, G and alpha are.
-The demo fits n, A and alpha (the two leading directions) and holds M, B and G at stated values
-— here the paper's, which in a twin experiment are the truth, as the output says — because a
-five-constant Jacobian at 4 cells per radius alone takes about six minutes on 2 cores.  From a
-start 30 % off, two stages each start from the previous answer (:mod:`calibrate.stages`):
+The data, ``calibrate/data/twin.csv`` (SYNTHETIC, NOT measurements): flat, hemisphere and 30°
+cone noses (R = 1 cm) at 200, 300 and 400 m/s, peak and quasi-steady forces (the cone: peak
+force and drag coefficient), made by the solver at 16 cells per radius with the paper's
+constants and 4 % noise.  The demo fits n, A and alpha, the directions these data determine best
+(``benchmarks/calibration_cost.py --identify``), and holds M, B and G at the paper's values, here
+the truth.  From a start 30 % off, two stages (:mod:`calibrate.stages`):
 
 1. the analytic surrogate (seconds), on the rows it can predict;
-2. the working stage: the runs at 4 and 7 cells per radius Richardson-extrapolated to the 16
-   cells per radius the data were made at (:class:`calibrate.ExtrapolatedModel`, order
-   ``--order``, default 2), from a Jacobian by forward differences of the 4 cells per radius
-   model at its start, scaled to the extrapolated forces, then Broyden-updated, five
-   iterations at most.
+2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's 16
+   (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
+   forward differences at 4 cells per radius, then Broyden-updated, five iterations at most.
 
-Why extrapolated: the forces converge at about order 2 between 4 and 7 cells per radius, the
-flat nose's too now that the model rounds its edge by half a cell (calibrate.MPMModel).  At the
-true constants the extrapolated model is as close to the data as the 16 cells per radius runs
-that made them, and the fit now reaches the floor of its loss, where the truth's loss lies within
-1 % of the answer's (benchmarks/README.md, eighth session).  Its discretisation uncertainty is
-how far the fitted constants move if the order were 1 instead (docs/calibration.md).
-``--no-extrapolate`` runs the plain chain instead: 4 cells per radius (four iterations), then 7
-cells per radius alone, whose discretisation uncertainty is the shift between the two.
-
-The MPM runs are float32 (``--dtype float64`` for double precision: 1.5 x slower, predictions
-within 4e-4; docs/calibration.md); the fit itself is float64.
-
-It prints the table (true, start, fitted, statistical and discretisation uncertainty), how far
-the finer resolution moves the predictions, warnings where the resolution or the edge of the
-usable soils limits the answer, and
-writes ``result.json``, ``summary.md`` and plots to ``out/demo_calibration``.  An interrupted
-demo continues where it stopped with ``--resume`` (stage by stage, iteration by iteration).
-
-``--model analytic`` runs the earlier demo instead: the analytic surrogate fitted to its own
-twin ``twin_analytic.csv`` (all six constants, then the determined ones), about a minute.
+``--no-extrapolate`` fits 4, then 7 cells per radius alone; ``--model analytic`` fits the
+surrogate to its own twin (``twin_analytic.csv``, about a minute).  The MPM runs are float32
+(``--dtype``), the fit float64.  It prints a line per stage and iteration, then the table
+(true, start, fitted, statistical and discretisation uncertainty) and where the report is
+(``out/demo_calibration``); ``--resume`` continues an interrupted demo.  Results and why this
+chain: docs/calibration.md, benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -56,13 +33,15 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
+from calibrate.console import brief  # noqa: E402
+
 from jaxpen import SandParams, soil  # noqa: E402
 
 FREE = ("M", "n", "A", "B", "G", "alpha")
 OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
 #: fitted in the MPM demo: the leading directions of the identifiability analysis (n with
 #: alpha: the quasi-steady forces; A: the peaks); M is not determined by these data, B and G are
-#: (weaker) but held to keep the demo within 10 minutes (see the module docstring)
+#: (weaker) but held to keep the demo within 10 minutes (docs/calibration.md)
 MPM_FREE = ("n", "A", "alpha")
 MPM_RESOLUTIONS = (4, 7)
 #: the resolution (cells per radius) the bundled twin data were made at (twin.csv's header)
@@ -154,24 +133,32 @@ def mpm_demo(a) -> int:
     for st in staged.stages:
         print(f"  {st['name']:>9}: {st['iterations']:2d} iterations, {st['elapsed_s']:5.0f} s, "
               "reduced chi^2 " + f"{st['chi2_reduced']:.3g}; "
-              + ", ".join(f"{n} = {st['params'][n]:.4g}" for n in MPM_FREE))
+              + ", ".join(f"{n} = {st['params'][n]:.4g}" for n in MPM_FREE)
+              + f"; {brief(st['message'])}")
     print()
-    print(summary_table(final, start=start, true=true, discretisation=staged.discretisation))
-    print("\nstat. err: the linearised standard error of the last stage (the data's noise); "
-          "comb.: stat. and discr. err in quadrature")
     for line in discretisation_notes(staged):
         print(line)
-    inside = [n for n in MPM_FREE if staged.combined.get(n)
-              and abs(final.params[n] - true[n]) <= staged.combined[n]]
-    print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "
-          "uncertainty of the truth")
     if final.undetermined:
         print("not determined by these data: " + "; ".join(d["direction"]
                                                            for d in final.undetermined))
-    print(f"results: {os.path.join(a.out, 'result.json')}, summary.md, fit_*.png")
-    print(f"\ndemo total: {time.perf_counter() - t0:.0f} s (MPM calibration, compilation "
+    print(f"demo total: {time.perf_counter() - t0:.0f} s (MPM calibration, compilation "
           "included)")
+    # the table a user came for, last, then where the report is
+    inside = [n for n in MPM_FREE if staged.combined.get(n)
+              and abs(final.params[n] - true[n]) <= staged.combined[n]]
+    print()
+    print(summary_table(final, start=start, true=true, discretisation=staged.discretisation))
+    print("stat. err: the linearised standard error of the last stage (the data's noise); "
+          "comb.: stat. and discr. err in quadrature")
+    print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "
+          "uncertainty of the truth")
+    _print_report_location(a.out, not a.no_plots)
     return 0
+
+
+def _print_report_location(out, plots=True) -> None:
+    print(f"report: {os.path.join(out, 'summary.md')} (with result.json"
+          + (" and the fit_*.png plots" if plots else "") + ")")
 
 
 def main(argv=None) -> int:
@@ -232,17 +219,14 @@ def surrogate_demo(a) -> int:
     elapsed = time.perf_counter() - t0
     used = tests.select(model.supported(tests))
     write_report(result, used, a.out, model=model, start=start, true=true, plots=not a.no_plots)
-    print()
-    print(summary_table(result, start=start, true=true))
-    print(f"\n{result.message}; {result.iterations} iterations; loss {result.loss:.4g} over "
-          f"{len(used)} rows (reduced chi^2 {result.chi2_reduced:.3g}); {elapsed:.0f} s")
+    print(f"\n{brief(result.message)}; {result.iterations} iterations; loss {result.loss:.4g} "
+          f"over {len(used)} rows (reduced chi^2 {result.chi2_reduced:.3g}); {elapsed:.0f} s")
     if result.skipped:
         print(f"skipped {len(result.skipped)} rows the model cannot predict "
               f"({result.skipped[0]['why']})")
     if result.undetermined:
         print("not determined by these data (stated uncertainties): "
               + "; ".join(d["direction"] for d in result.undetermined))
-    print(f"results: {os.path.join(a.out, 'result.json')}, summary.md, fit_*.png")
 
     # Stage 2: what a user does next — hold the constants the data cannot determine at
     # literature values (here the paper's, which in a twin experiment are the truth: say so)
@@ -253,6 +237,7 @@ def surrogate_demo(a) -> int:
     if lost and keep:
         print(f"\nStage 2: {', '.join(sorted(lost))} held at the paper's values (in this twin "
               f"experiment: the truth); refitting {','.join(keep)} from the same start")
+        print(f"  (the first fit's report: {os.path.join(a.out, 'summary.md')})")
         t1 = time.perf_counter()
         r2 = calibrate.fit(tests, model, free=keep, start={k: start[k] for k in keep},
                            base=true_params, optimizer="lm", max_iter=a.max_iter,
@@ -260,12 +245,17 @@ def surrogate_demo(a) -> int:
                            progress=not a.no_progress)
         write_report(r2, used, os.path.join(a.out, "stage2"), model=model,
                      start={k: start[k] for k in keep}, true=true)
-        print(summary_table(r2, start={k: start[k] for k in keep}, true=true))
-        print(f"{r2.message}; {r2.iterations} iterations; reduced chi^2 "
+        print(f"{brief(r2.message)}; {r2.iterations} iterations; reduced chi^2 "
               f"{r2.chi2_reduced:.3g}; {time.perf_counter() - t1:.0f} s")
         if r2.undetermined:
             print("still not determined: " + "; ".join(d["direction"] for d in r2.undetermined))
-    print(f"\ndemo total: {time.perf_counter() - t0:.0f} s (model '{a.model}')")
+        print(f"demo total: {time.perf_counter() - t0:.0f} s (model '{a.model}')\n")
+        print(summary_table(r2, start={k: start[k] for k in keep}, true=true))
+        _print_report_location(os.path.join(a.out, "stage2"))
+    else:
+        print(f"demo total: {time.perf_counter() - t0:.0f} s (model '{a.model}')\n")
+        print(summary_table(result, start=start, true=true))
+        _print_report_location(a.out, not a.no_plots)
     return 0
 
 

@@ -35,6 +35,7 @@ import numpy as np
 from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
 
+from .console import refusal_line, short_reason
 from .data import TestSet
 from .model import NO_COVER, Model, make_model
 
@@ -179,55 +180,35 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         callback: Callable | None = None, jacobian: str = "exact",
         initial_jacobian=None, initial_jacobian_residuals=None,
         difference_model: Model | None = None) -> FitResult:
-    """Fit the free soil constants to a test set.
+    """Fit the free soil constants to a test set; returns a :class:`FitResult` (SI units).
 
     Args:
         tests: validated data (:func:`calibrate.load_tests`).
         model: a :class:`Model` or its name (``"analytic"``, ``"piston"``, ``"mpm"``).
-        free: names of the fitted constants (default: the soil model's ``default_free``;
-            for Grigoryan's sand M, n, A, B, G, alpha).
-        start: starting values of (some of) the free constants; others from ``base``.
-        base: the soil whose non-free constants are kept, any
-            :class:`~jaxpen.soil_model.AbstractSoil` (default: the paper's sand).
-        optimizer: ``"lm"`` (Levenberg–Marquardt), ``"adam"`` or ``"lbfgs"`` (optax).
-        max_iter: iterations in all (a resumed fit counts the ones already done).
-        state_dir: where the state is saved after each iteration (``None``: not saved).
-        resume: continue from ``state_dir``'s saved state (error if it is another fit).
-        progress: show a tqdm bar (iteration, loss, current constants).
-        learning_rate: adam's step in ``u`` (log / logit units).
-        ftol, xtol, gtol: LM stops when the relative loss decrease, the step in ``u``
-            (max-norm) or the gradient (max-norm) falls below these.
-        rcond: singular values of the scaled Jacobian below ``max(rcond × max, 1)`` mark
-            undetermined directions (below 1: known to worse than ±100 % given the stated
-            uncertainties).
-        skip_unsupported: drop rows the model cannot predict (listed in ``skipped``) instead
-            of raising.
-        bounds: overrides of the transform bounds (see :class:`ParameterSpace`).
-        callback: called as ``callback(iteration, u, loss)`` after each saved iteration (for
-            tests that simulate an interruption by raising).
-        jacobian: LM only.  ``"exact"``: the forward-mode Jacobian at every accepted point
-            (trial points evaluated with it too, so it comes free on acceptance).
-            ``"broyden"``: one Jacobian at the start — ``initial_jacobian`` if given (e.g. the
-            previous, coarser stage's, :attr:`FitResult.jacobian_u`), else ``jacfwd`` — then
-            Broyden's rank-one secant update from every trial step, so that an iteration costs
-            one forward evaluation; the statistical errors then come from that updated
-            Jacobian (an approximation: said so in :attr:`FitResult.jacobian_kind`).
-            ``"difference"``: the same, from a forward-difference Jacobian at the start, in
-            steps of :data:`DIFFERENCE_STEP` in ``u``, of ``difference_model`` (default this
-            model) scaled row by row to this model's forces as ``initial_jacobian_residuals``
-            scale an inherited one: one forward run per free constant (of a coarse model
-            a fifth of a 7 cells per radius run), where ``jacfwd`` costs 2-4 runs per
-            constant and a compilation of its own.
-        initial_jacobian: ``(rows, free)`` Jacobian of the residuals in ``u`` for
-            ``jacobian="broyden"``; ignored when its shape does not match.
-        initial_jacobian_residuals: the residuals of the model ``initial_jacobian`` belongs
-            to, at ``start``.  With them each row of the Jacobian is scaled by the ratio of
-            this model's prediction to that model's there (the same relative sensitivities):
-            a coarse resolution's Jacobian is as much too large as its forces, and unscaled it
-            would shorten every step by that ratio until Broyden's updates caught up.
-        difference_model: the model whose forward differences start a ``"difference"`` fit
-            (a cheaper one predicting the same rows: an extrapolated model's coarse
-            resolution, say); ``None``: the fitted model itself.
+        free: the fitted constants (default: ``base``'s ``default_free``).
+        start: starting values of (some of) the free constants; ``base`` (default: the paper's
+            sand, any :class:`~jaxpen.soil_model.AbstractSoil`) gives the rest.
+        optimizer, learning_rate: ``"lm"`` (Levenberg–Marquardt), ``"adam"`` (its step in
+            ``u``, log / logit units) or ``"lbfgs"`` (optax).
+        max_iter, state_dir, resume: iterations in all (a resumed fit's included); where the
+            state is saved after each iteration; continue from it.
+        progress: show per-iteration progress (a bar, or a line each for an MPM model).
+        ftol, xtol, gtol: LM stops when the loss decrease (relative), the step or the gradient
+            in ``u`` (max-norms) falls below these.
+        rcond: singular values below ``max(rcond × max, 1)`` mark undetermined directions.
+        skip_unsupported, bounds: drop the rows the model cannot predict (else raise);
+            overrides of the transform bounds (:class:`ParameterSpace`).
+        callback: ``callback(iteration, u, loss)`` after each saved iteration.
+        jacobian: LM only: ``"exact"`` (``jacfwd`` at every accepted point), ``"broyden"``
+            (``initial_jacobian`` or one ``jacfwd``, then Broyden's update: one forward run per
+            iteration, approximate errors), ``"difference"`` (Broyden from forward differences,
+            step :data:`DIFFERENCE_STEP`, of ``difference_model`` if given).
+        initial_jacobian, initial_jacobian_residuals: an inherited ``(rows, free)`` Jacobian in
+            ``u``; its model's residuals at ``start`` scale it row by row to this model's forces.
+
+    Raises:
+        ValueError: bad options, no row the model can predict, an unusable or unstable start.
+        StateMismatch, StateFileError, FileNotFoundError: ``resume`` without a matching state.
     """
     t_start = time.perf_counter()
     model = make_model(model) if isinstance(model, str) else model
@@ -300,9 +281,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
 
 
 class _Progress:
-    """Per-iteration progress: a tqdm bar for a cheap model; for an expensive one a line per
-    iteration with its time and an estimate of the time left (printed, so that a log of a
-    long MPM fit shows it too)."""
+    """Per-iteration progress: a tqdm bar for a cheap model (shown on a terminal only); for an
+    expensive one a line per iteration with its time and an estimate of the time left (printed,
+    so that a log of a long MPM fit shows it too).  Messages go through :meth:`warn`, above the
+    bar (``tqdm.write``), never into it."""
 
     def __init__(self, model, optimizer, max_iter, space, enabled=True, label=None):
         self.space, self.max_iter, self.enabled = space, max_iter, enabled
@@ -314,7 +296,9 @@ class _Progress:
         self.started = False
         if enabled and not self.lines:
             from tqdm.auto import tqdm
-            self.bar = tqdm(total=max_iter, desc=self.label, unit="it", dynamic_ncols=True)
+            # disable=None: no bar where stderr is not a terminal (a log file, a pipe)
+            self.bar = tqdm(total=max_iter, desc=self.label, unit="it", dynamic_ncols=True,
+                            disable=None)
 
     def __call__(self, it, u, loss, extra=None):
         if not self.enabled:
@@ -346,7 +330,8 @@ class _Progress:
     def warn(self, text):
         if self.enabled:
             if self.bar is not None:
-                self.bar.write(text)
+                from tqdm.auto import tqdm
+                tqdm.write(text)  # clears the bar, prints the line, draws the bar again
             else:
                 print(text, flush=True)
 
@@ -360,10 +345,9 @@ class _Progress:
 MAX_STEP = 3.0
 
 #: the step in u (log / logit units: 1 % of a log-transformed constant) of the forward
-#: differences of ``jacobian="difference"``.  At the demo's start (4 cells per radius) it gives
-#: columns within 4-33 % of ``jacfwd``'s and as good a first step (loss 14.5 against 14.2); a
-#: step of 0.05 gave columns 14-57 % off, a secant over the forces' curvature that far from
-#: the answer, and a first step to loss 42 (benchmarks/README.md)
+#: differences of ``jacobian="difference"``: local enough to give as good a first step as
+#: ``jacfwd`` at the demo's start, where 0.05 spans the forces' curvature (benchmarks/README.md,
+#: "The starting Jacobian")
 DIFFERENCE_STEP = 0.01
 
 #: refused trials (constants that are not a usable soil) within one LM iteration before the
@@ -466,12 +450,12 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 break
             refusals, why = refusals + 1, why or unusable[0]
             lam, nu = lam * nu, nu * 2.0
+        # one short line per iteration; the full reasons stay in the history (the report)
         if refusals:
-            report.warn(f"  {refusals} trial step(s) refused, more damping each: not a usable "
-                        f"soil ({why})")
+            report.warn("  " + refusal_line(refusals, why))
         unstable = []
         if unusable:  # every damping tried leaves the usable soils: u is on their edge
-            report.warn(f"  trial step rejected: not a usable soil ({unusable[0]})")
+            report.warn(f"  trial step rejected: not a usable soil ({short_reason(unusable[0])})")
             accepted = False
             state["lam"], state["nu"] = lam, nu
             state["converged"] = True
@@ -481,7 +465,9 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
             r_try = trial(u_try)
             unstable = ev.unstable_rows(r_try)
             if unstable:
-                report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable)}")
+                more = f" and {len(unstable) - 2} more" if len(unstable) > 2 else ""
+                report.warn(f"  trial step rejected: unstable run of {'; '.join(unstable[:2])}"
+                            + more)
             loss_try = 0.5 * float(r_try @ r_try) if not unstable else math.inf
             if broyden and not unstable:  # secant update along the step taken
                 J = J + np.outer(r_try - r - J @ step, step) / float(step @ step)

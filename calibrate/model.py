@@ -3,35 +3,19 @@
 A model turns a test set into a pure function ``predict(params) -> Float[Array, "n_rows"]``
 (SI units, the row order of the test set) that ``jax.jit`` and ``jax.jacfwd`` see through.
 
-* :class:`MPMModel` (``"mpm"``): each test condition run with :func:`jaxpen.simulate` at
-  ``resolution`` cells per radius, constant velocity (the inverse experiment), for its own
-  duration and depth; velocities of one nose with similar durations are batched with
-  ``jax.vmap``; the time step is sized for the trial constants (a ladder of wave speeds); the
-  quantities are read with :mod:`jaxpen.signals` (filter width
-  :data:`jaxpen.signals.DEFAULT_FILTER_WIDTH`).  See ``docs/calibration.md``.
-* :class:`AnalyticModel` (``"analytic"``): the paper's closed forms — flat-nose peak
-  ``= piston_shock(V).stress × π R²`` (first-impact contact pressure: the exact uniaxial-strain shock);
-  quasi-steady force of a flat end or a hemisphere from (3.1) with ``Cx = 1``; a cone's drag
-  coefficient from (3.2) with the shock density of (3.6) ("refined") and its force
-  ``Cx ½ ρ0 V² π R²`` (a fully immersed cone at constant speed: peak and quasi-steady read
-  alike).  It has no hemisphere peak: such rows are skipped (reported).
-* :class:`PistonModel` (``"piston"``): the flat-nose peak alone (the compressibility part).
+* :class:`MPMModel` (``"mpm"``): each test run with :func:`jaxpen.simulate` at constant velocity
+  (the inverse experiment), for its own duration and depth, the time step following the trial
+  constants; the quantities read with :mod:`jaxpen.signals`.
+* :class:`ExtrapolatedModel`: two MPM resolutions Richardson-extrapolated to a finer one.
+* :class:`AnalyticModel` (``"analytic"``): the paper's closed forms, for Grigoryan's sand only:
+  the flat-nose peak ``piston_shock(V).stress × π R²``, the quasi-steady force of a flat end or
+  a hemisphere from (3.1), a cone's drag coefficient from (3.2) with the shock density of (3.6)
+  and its force ``Cx ½ ρ0 V² π R²``.  It has no hemisphere peak: such rows are skipped.
+* :class:`PistonModel` (``"piston"``): the flat-nose peak alone.
 
-Fast surrogates fit in seconds and give the full MPM fit its starting point; they are
-*models*, with their own biases: constants fitted with them are not those of the MPM solver.
-
-What the surrogates can identify (twin experiments on R = 1 cm bodies at 100–400 m/s with a
-stated 4 % uncertainty; singular values of the Jacobian of the normalised residuals w.r.t.
-ln(constants), where < 1 means "known to worse than ±100 %"):
-
-* ``piston`` (7 flat-nose peaks): A and B (the shock states lie on the Bézier junction and the
-  Hugoniot) and n (through the junction's start point); M, G, alpha are not (singular values
-  0.05, 0.003, 2e-5).  Noise-free data recover A, B, n to 1e-9 with the others fixed.
-* ``analytic`` (49 rows: flat peaks and quasi-steady forces, hemisphere quasi-steady forces,
-  cone peaks and drag coefficients): alpha to ±2 % (the (3.1) quasi-steady forces), then
-  n, A, B to ±6–9 % once M and G are held; M and G are not (singular values 0.12 and 0.016,
-  i.e. ±800 % and ±6000 %).  Noise-free data recover all six (the model is exact), but that
-  says nothing about real data.
+The surrogates fit in seconds and give the MPM fit its starting point; they have their own
+biases, so constants fitted with them are not the solver's.  What each can identify:
+docs/calibration.md.
 """
 
 from __future__ import annotations
@@ -208,9 +192,8 @@ def _closed_forms(tests: TestSet, cone_method: str) -> Callable[[AbstractSoil], 
     ``U = V sin β``) shares one vmapped :func:`~jaxpen.analytic.piston_shock`, and the seed
     method's cones one :func:`~jaxpen.analytic.cone_drag_coefficient`: each root solve in a
     trace is compiled on its own, with its implicit-function adjoint, so one solve per nose
-    would compile one copy per nose.  Compilation dominates a surrogate fit (measured on the
-    bundled twin_analytic.csv, four noses, ``jacfwd`` over four constants: 15.8 s to compile
-    with a solve per nose, 9.4 s with one).
+    would compile one copy per nose, and compilation dominates a surrogate fit
+    (benchmarks/README.md, the test suite).
     """
     rows = tests.rows
     n = len(rows)
@@ -270,89 +253,31 @@ class PistonModel(Model):
 class MPMModel(Model):
     """Every test run with the MPM solver at constant velocity (the inverse experiment).
 
-    Each test runs only as long and as deep as it needs: its duration is the time to travel
-    ``nose.length + 2 diameters`` (the quasi-steady window of :mod:`jaxpen.signals`) plus
-    ``margin`` (10 %), capped at ``max_duration``; the soil is as deep as its own travel plus
-    eight radii.  Velocities of one nose run together (``jax.vmap``) only while the slowest of
-    the batch needs at most ``batch_spread`` times the duration of the fastest, so that a
-    100 m/s test does not make the 400 m/s tests of its nose run four times too long.  The
-    default, 1, runs every velocity on its own: on a CPU a vmapped batch costs what its runs
-    cost one after another, and each member runs for the slowest one's duration in the soil
-    depth that the fastest one's travel over that duration needs.  Measured on 2 CPU cores, the
-    demo's cone at 200, 300 and 400 m/s, 4 cells per radius: one batch 18.6 s forward and
-    128 s for ``jacfwd`` over three constants, three runs 8.5 s and 57 s; compilation
-    6-18 s either way.  A larger spread (fewer compilations) pays on an accelerator.
-
-    The time step follows the trial constants and each test's own velocity: it is ``cfl`` of
-    the CFL limit of the trial soil's fastest wave (:func:`jaxpen.analytic.wave_speed` at the
-    batch's fastest body, not the test set's), computed inside the run
-    (``SimConfig(soil_time_step=True)``), so the predictions are continuous and differentiable
-    in the constants through the step as well.  The number of steps is static: it is sized
-    for that wave speed rounded up to the next level of a geometric ladder (ratio
-    ``wave_speed_ratio``), and the run covers as much more than its duration as the level
-    exceeds the soil's speed.  Constants that stay on one level share one compilation; a fit
-    that moves to stiffer sand moves up the ladder (a recompilation, made a level higher than
-    it needs so that the next trials reuse it, :meth:`headroom_key`) and never ends a run
-    early; any compilation whose levels cover a trial serves it (:meth:`covering_key`).  Before,
-    the step itself was sized for the level: the predictions then jumped where the constants
-    crossed a level (at 4 and 7 cells per radius extrapolated, by 2.5 % on the flat nose's
-    400 m/s rows where A crosses 437 m/s), and the fit stopped at such a cliff.  Without a
-    ``key`` (:meth:`predictor`), the step is sized for the paper's sand, statically.
-
-    The record is sampled every whole number of steps closest to 1 µs for the paper's sand at
-    the batch's velocity, the same number on every level, and the step is exactly ``cfl`` of the
-    trial soil's limit, not rounded down to a divisor of 1 µs.  The longer the step, the closer
-    the coarse forces are to converged: every step's particle-to-grid-to-particle transfer
-    smooths the velocity field a little, a numerical viscosity ~ h²/dt.  At 4 cells per radius
-    (flat nose, 200 m/s) the quasi-steady force grows from 57 to 105 kN as the step shrinks from
-    750 to 77 ns, and with PIC transfers from 260 to 575 kN between 500 and 125 ns; the contact,
-    the soil's hysteresis and the artificial viscosity are not the cause
-    (``benchmarks/README.md``).  At ``cfl`` 0.7 the nine demo tests at the truth are half as far
-    from the data (χ² 1205 against 2292 at 4 cells per radius, 193 against 352 at 7, measured
-    with the level's step).  It is not the default because the trial soil's bound does not hold:
-    a flat nose's impact shock overshoots (2.2 × the 1D shock stress at 7 cells per radius,
-    400 m/s, soft constants n 1.668, A 221, α 0.382), the soil keeps the density it reached,
-    and its relief waves then take the largest CFL number, as a multiple of ``cfl``, at 400 m/s
-    to 1.35, 1.76 and 2.00 at 4, 7 and 16 cells per radius with those constants (1.05, 1.27 and
-    1.50 with the paper's; ``benchmarks/time_step.py --parts cfl``).  At 0.5 the demo's
-    resolutions stay below 0.9, but the soft constants at 16 cells per radius reach 1.00: such a
-    run is flagged unstable and the fit names it and rejects the step.
-
-    A flat nose's edge is rounded by a quarter circle of ``flat_edge_fillet`` (default 0.5)
-    grid cells, :func:`jaxpen.bodies.rounded_flat_nose`.  The fillet shrinks with the cell, so
-    the limit is the sharp nose; what it changes is how the coarse runs get there.  With the
-    sharp edge, at 4 cells per radius the face is never relieved from its edge within the peak's
-    time (the soil dragged through the grid confines it like a wider piston), the peak is a later
-    event than at 16 cells per radius, and the forces converge irregularly (the order from 4 and
-    7 to 16 cells per radius 0.2-0.4 for the peaks).  With half a cell, the demo's nine tests at
-    the truth, extrapolated from 4 and 7 to 16 cells per radius at order 2, lie within 4 % of the
-    sharp-edged 16 cells per radius values (χ² against the data 16 instead of 78; the flat rows
-    were 3-15 % high).  One cell over-corrects (5-11 % low).  The fraction was chosen from these
-    two tries against the twin's flat rows.  Independently of the twin (flat nose, 276 m/s, 4-16
-    cells per radius), the fillet lowers the error at every resolution and keeps the limit: the
-    first-order extrapolations from 12 and 16 cells per radius are 52.6 and 120.3 kN
-    (quasi-steady, peak) with it, 49.8 and 120.0 kN without (``benchmarks/README.md``).
-
-    Peak forces use the filter width ``filter_width`` (s), which must match the measuring bar.
+    A test runs only as long as it needs to travel ``nose.length + 2 diameters`` (the
+    quasi-steady window) plus 10 %, in soil as deep as that travel plus eight radii.  Its time
+    step is ``cfl`` of the CFL limit of the trial soil's fastest wave at its velocity, computed
+    inside the run (``SimConfig(soil_time_step=True)``), so the predictions are continuous and
+    differentiable in the constants; only the number of steps is static, sized for a ladder of
+    wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  A flat nose's
+    edge is rounded by ``flat_edge_fillet`` cells, which vanishes with the cell; it lets the
+    coarse runs converge to the sharp nose's limit regularly.  Why each choice, with the
+    measurements: docs/calibration.md and benchmarks/README.md.
 
     Args:
         resolution: cells per nose radius.
-        filter_width: Gaussian filter width, s, for peak and quasi-steady forces.
-        max_duration: upper bound on the simulated time, s (cost control; a slow test whose
-            window is not reached gets the clipped window of ``signals.default_window``).
-        batch_spread: largest ratio of durations within one vmapped batch (default 1: one
-            run per velocity).
-        wave_speed_ratio: ratio between the wave-speed levels of the time step (> 1).
-        cfl: the step as a fraction of the CFL limit of the level, in (0, 1] (default 0.5,
-            as ``SimConfig``'s).
-        flat_edge_fillet: radius of the quarter circle that rounds a flat nose's edge, in grid
-            cells (default 0.5; 0: the sharp edge).
-        config_overrides: extra ``SimConfig`` fields, e.g. ``container_radius``, or
-            ``dtype="float32"``: the runs in single precision, 1.5 x faster on 2 CPU cores
-            (the demo's nine tests: 31 s against 45-53 s at 6 cells per radius, 10.2 s
-            against 15.0 s at 4), predictions as float64's to 4e-4 (0.01 of the demo's data
-            uncertainties), ``jacfwd`` to 2.5 % (Frobenius norm; it is only 1.15 x faster).
-            The residuals and the fit stay float64.
+        filter_width: Gaussian filter width of the force record, s (default
+            :data:`jaxpen.signals.DEFAULT_FILTER_WIDTH`); it must match the measuring bar's.
+        max_duration: longest simulated time per test, s (cost control).
+        batch_spread: largest ratio of durations run as one vmapped batch (default 1: one run
+            per velocity, the fastest on a CPU).
+        wave_speed_ratio: ratio between the rungs of the wave-speed ladder (> 1).
+        cfl: the step as a fraction of the CFL limit, in (0, 1] (default 0.5).
+        flat_edge_fillet: the flat edge's radius in grid cells, in [0, resolution) (0: sharp).
+        config_overrides: further ``SimConfig`` fields, e.g. ``dtype="float32"`` (1.5 x faster,
+            predictions within 4e-4; the fit stays float64).
+
+    Raises:
+        ValueError: an argument outside its range.
     """
 
     name = "mpm"
@@ -440,9 +365,8 @@ class MPMModel(Model):
         """``key`` one rung higher for every velocity: the compilation a fit makes when it
         needs a new one, so that the next trials (a stiffer or softer soil moves the rungs of
         some velocities by one) reuse it.  It costs each run up to ``wave_speed_ratio`` - 1
-        more steps (the record's overrun past the test's end): in the demo about 5 s per
-        evaluation of its 4 and 7 cells per radius pair, where a recompilation took about
-        55 s."""
+        more steps (the record's overrun past the test's end), far less than a recompilation
+        (docs/calibration.md)."""
         if not isinstance(key, tuple):
             return key
         return tuple((v, self._level(self._rung(level) + 1)) for v, level in key)
@@ -555,34 +479,25 @@ def richardson_weight(coarse: float, fine: float, order: float = 1.0,
 class ExtrapolatedModel(Model):
     """The MPM solver at two resolutions, Richardson-extrapolated to a finer one.
 
-    ``predict = F_fine + w (F_fine - F_coarse)`` with ``w`` from :func:`richardson_weight`:
-    the force the solver would give at ``target_resolution`` cells per radius (``None``: the
-    continuum, for measurements) if its error were ``C N^-order`` at ``N`` cells per radius.
-    Each prediction costs one run at each resolution (at 4 and 7 cells per radius the coarse
-    run adds a fifth to the fine one's cost), and the extrapolation is differentiable like
-    the runs.
-
-    Why: at the 4-8 cells per radius a calibration can afford, the solver's forces are 6-80 %
-    above those at 16 cells per radius, and a fit through a single resolution moves the
-    constants to absorb that bias (the demo's A: 202 m/s against a true 500 at 7 cells per
-    radius).  The bias shrinks with the resolution in a regular way for the hemisphere and the
-    cone (at about order 2 between 4 and 7 cells per radius), not for the flat nose, whose
-    forces converge unevenly: at 4 cells per radius its face is never relieved from the edge
-    within the peak's time, so its coarse and fine peaks are different events
-    (benchmarks/README.md).  The order is
-    an assumption: :func:`calibrate.stages.extrapolation_check` measures how much the fitted
-    constants depend on it (``order`` against ``alternative_order``), and that is their
-    discretisation uncertainty.
+    ``predict = F_fine + w (F_fine - F_coarse)`` with ``w`` from :func:`richardson_weight`: the
+    force the solver would give at ``target_resolution`` cells per radius if its error were
+    ``C N^-order``.  A prediction costs one run at each resolution, and it is differentiable
+    like the runs.  Why: at the resolutions a calibration can afford the forces are well above
+    their limits, and a fit through one resolution moves the constants to absorb that bias.
+    The order is an assumption; :func:`calibrate.stages.extrapolation_check` measures how much
+    the answer depends on it (docs/calibration.md).
 
     Args:
-        coarse, fine: the two :class:`MPMModel` (``coarse.resolution < fine.resolution``).
-        order: the assumed order of convergence ``p`` (default 1: the scheme's asymptotic
-            order).
+        coarse, fine: the two models with a ``resolution`` (``coarse.resolution <
+            fine.resolution``), usually :class:`MPMModel`.
+        order: the assumed order of convergence ``p`` (default 1).
+        target_resolution: cells per radius extrapolated to; ``None``: the continuum (for
+            measurements).  For twin data the solver made at ``N`` cells per radius, ``N``.
         alternative_order: the order the answer's dependence on ``p`` is measured against
             (default 2 for ``order < 1.5``, else 1).
-        target_resolution: cells per radius extrapolated to; ``None`` (default): the
-            continuum.  In a twin experiment whose data the solver made at ``N_data`` cells
-            per radius, ``N_data``: the model that made the data is the one to recover.
+
+    Raises:
+        TypeError: a model without a resolution.
     """
 
     name = "extrapolated"

@@ -11,6 +11,7 @@ import numpy as np
 
 from jaxpen.observables import OBSERVABLES
 
+from .console import event_lines, trial_events
 from .data import Measurement, TestSet
 from .statistics import FitResult
 
@@ -169,6 +170,7 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None
                       f"{_fmt(st['chi2_reduced'], 3)} | "
                       + " | ".join(_fmt(st["params"][n]) for n in result.free) + " |")
         md.append("")
+    md += _trial_markdown(result, staged)
     md += ["## Correlation", "",
            "| | " + " | ".join(result.free) + " |", "|---" * (len(result.free) + 1) + "|"]
     for n, row in zip(result.free, result.correlation):
@@ -191,6 +193,25 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None
         md += ["", "## Plots", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
                                       for p in plots]
     return "\n".join(md) + "\n"
+
+
+def _trial_markdown(result: FitResult, staged=None) -> list[str]:
+    """The refused and rejected trial steps of every stage, with their full reasons (the
+    console prints one short line per iteration)."""
+    if staged is not None:
+        per_stage = [(st["name"], st.get("trial_events") or []) for st in staged.stages
+                     if not st.get("skipped")]
+    else:
+        per_stage = [(None, trial_events(result.history))]
+    lines = []
+    for name, events in per_stage:
+        lines += [f"- {line}" for line in event_lines(events, f"{name}, " if name else "")]
+    if not lines:
+        return []
+    return ["## Refused and rejected trial steps", "",
+            "A refused trial (constants that are not a usable soil) costs no run and is retried "
+            "with more damping within its iteration; a rejected one ends the iteration.", ""] \
+        + lines + [""]
 
 
 def _plots(result: FitResult, tests: TestSet, out_dir: str, model) -> list[str]:
@@ -278,6 +299,8 @@ def write_report(result: FitResult, tests: TestSet, out_dir: str, model=None,
     out = (staged.to_json(used, start=start, true=true) if staged is not None
            else result.to_json(used, start=start, true=true))
     out["plots"] = [os.path.basename(p) for p in paths]
+    if staged is None:  # (a chain keeps them per stage, in "stages")
+        out["trial_events"] = trial_events(result.history)
     # Units of everything above: constants (dimensionless where not listed), SI measured values.
     units = type(result.params_soil).units
     out["units"] = {"params": {n: units.get(n, "1") for n in out.get("params", {})},

@@ -8,36 +8,15 @@ the MPM model at a coarse resolution, then at the working resolution::
               Stage(MPMModel(resolution=6))]
     staged = fit_stages(tests, stages, free=("A", "B", "alpha"), state_dir="out/fit")
 
-A constant fitted with a discretised model carries two uncertainties: the *statistical* one of
-the data (the linearised standard error of the last stage), and the *discretisation* one of
-the model, which does not shrink with more data.  The latter is the shift of the fitted value
-between the two finest resolutions of the chain, ``|x(N2) - x(N1)|``; it tells whether the
-resolution was enough.  How it relates to the error left at ``N2``: the forces of this solver
-converge at first order (``benchmarks/README.md``), so to leading order the fitted constants
-do too, ``x(N) = x_inf - C/N``.  The shift is then ``C (1/N1 - 1/N2)``, the error left at
-``N2`` times ``N2/N1 - 1``: equal to it for ``N2 = 2 N1``, half of it for the pair 4, 6.
-Against data made by the solver itself at ``N_data`` (a twin experiment), the error left is
-``C (1/N2 - 1/N_data)``: for 4, 6 against 16 the shift is 0.8 of it.  The two uncertainties are
-combined in quadrature; :attr:`StagedFit.extrapolated` gives the first-order Richardson value
-of the constants, ``x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)``, for comparison.
-
-The shift of two fitted values is only as good as the two fits: one stopped by its iteration
-budget, or held on the edge of the usable soils (a coarse model whose forces are too high for
-any usable sand to match the data), understates it.  So the chain also measures, at no extra
-cost, what the finer resolution changes at one point: the constants where the coarser stage
-ended and the finer one started were run by both models (:func:`resolution_check`).  From
-there it gives how many data uncertainties the resolution moves each prediction, and the
-linearised shift of the constants (one Gauss–Newton step).  The discretisation uncertainty is
-the larger of the two shifts.
-
-A chain whose last stage is an :class:`~calibrate.model.ExtrapolatedModel` (two resolutions
-Richardson-extrapolated to a finer one) has no such pair: its discretisation uncertainty is how
-much its answer depends on the assumed order of convergence (:func:`extrapolation_check`, one
-more coarse run at the answer).
-
-Every stage saves its state in its own folder ``<state_dir>/stage<k>-<model>`` after every
-iteration, and ``<state_dir>/stages.json`` records the finished stages: ``resume=True`` skips
-those and continues the interrupted one where it stopped.
+A constant fitted with a discretised model carries a *statistical* uncertainty (the linearised
+standard error of the last stage) and a *discretisation* one that more data do not shrink: the
+larger of the shift of the fitted value between the two finest resolutions and its linearised
+shift where both ran (:func:`resolution_check`), since a fit stopped by its budget or held on
+the edge of the usable soils understates the former.  For an extrapolated last stage it is how
+much the answer depends on the assumed order (:func:`extrapolation_check`).  The two are combined
+in quadrature; the reasoning is in docs/calibration.md.  Every stage saves its state in
+``<state_dir>/stage<k>-<model>`` after every iteration and ``<state_dir>/stages.json`` records
+the finished ones, so ``resume=True`` continues where the chain stopped.
 """
 
 from __future__ import annotations
@@ -55,6 +34,7 @@ import numpy as np
 from jaxpen.soil import SandParams
 from jaxpen.soil_model import AbstractSoil
 
+from .console import trial_events
 from .data import TestSet
 from .fit import MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
@@ -149,7 +129,7 @@ def _summary(stage: Stage, result: FitResult, rows) -> dict:
             "chi2_reduced": result.chi2_reduced, "jacobian": result.jacobian_kind,
             "jacobian_u": result.jacobian_u, "start": result.start,
             "residuals": result.residuals, "residuals_start": result.residuals_start,
-            "rows": [m.label() for m in rows]}
+            "rows": [m.label() for m in rows], "trial_events": trial_events(result.history)}
 
 
 def _fingerprint(tests, stages, free, base):

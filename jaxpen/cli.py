@@ -95,7 +95,7 @@ def _common(p):
                    help="Gaussian filter width (s) of the force record; the peak depends on it")
     p.add_argument("--contact", choices=tuple(_CONTACTS), default="penalty",
                    help="body-soil contact: penalty forces on the particles (default), the node "
-                        "band of earlier versions, or nodes engaged by the particles' gap "
+                        "band ahead of the face, or nodes engaged by the particles' gap "
                         "(docs/contact.md)")
     p.add_argument("--soil", metavar="FILE.json",
                    help='the soil: a JSON object {"model": "grigoryan" | "tabulated", constant: '

@@ -315,21 +315,16 @@ def piston(velocity: ArrayLike, params: AbstractSoil | None = None, *, cells: in
         geometry: ``"planar"`` (uniaxial strain), ``"cylindrical"`` or ``"spherical"``
             (expanding cavity of initial radius ``inner_radius``, m).
         cfl: Courant safety factor of :func:`time_step`.
-        max_velocity: largest piston speed the time step must allow for, m/s (static; the run is
-            not checked against ``velocity`` itself, which may be traced).
-        max_wave_speed: override of the static wave-speed estimate, m/s (default: that of
-            the soil model's default constants, :func:`time_step`).
+        max_velocity, max_wave_speed: the largest piston speed the static time step allows
+            for, m/s; an override of its wave-speed estimate, m/s (:func:`time_step`).
         linear_viscosity, quadratic_viscosity: ``c_l``, ``c_q`` of the bulk viscosity
-            ``Q = rho (c_q du² + c_l c |du|)`` on compressing cells (``du`` the velocity jump
-            across the cell, ``c`` the bulk sound speed).  Defaults 1.0 and 2.0.  The linear term is
-            larger than usual on purpose: ``rho_max`` latches any density overshoot behind the
-            shock and the relief branch is steep, so an overshoot leaves the plateau on a relief
-            line, below the exact stress, by a mesh-independent amount (measured at 400 m/s,
-            200 cells: -1.1% with c_l = 0.2, -0.08% with 0.5, -3e-6 with 1.0).
-        snapshot_times: times (s) of the profile snapshots (rounded to steps); default 4 equally
-            spaced times ending at ``duration``.
+            ``Q = rho (c_q du² + c_l c |du|)`` on compressing cells (``du`` the velocity jump,
+            ``c`` the bulk sound speed).  ``c_l`` = 1 is larger than usual on purpose: the
+            history latches any density overshoot behind the shock, which would leave the
+            plateau on a relief line below the exact stress (docs/design.md).
+        snapshot_times: times (s) of the profile snapshots; default 4 up to ``duration``.
         change_time, velocity_after: from ``change_time`` (s) on, the piston moves at
-            ``velocity_after`` (m/s) — e.g. to send a relief wave.  ``None``: constant speed.
+            ``velocity_after`` (m/s), e.g. to send a relief wave.
 
     Returns:
         :class:`ColumnResult`.  Warns (``RuntimeWarning``) when a concrete run broke CFL.

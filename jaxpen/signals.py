@@ -1,10 +1,9 @@
 """Force signals read from a simulation :class:`~jaxpen.Result`.
 
 The raw contact force of an explicit solver fluctuates from step to step, and the *peak* of a
-force record depends on the bandwidth of whatever measured it: in the project's prototype, box
-filters of 1, 2, 5 and 10 µs gave peaks of 268, 198, 157 and 141 kN for the same run.  So the
-filter here is part of the model of the measurement: choose ``width`` to match the measuring bar
-(its rise time / bandwidth) and report it beside every peak.
+force record depends strongly on the bandwidth of whatever measured it.  So the filter here is
+part of the model of the measurement: choose ``width`` to match the measuring bar (its rise time
+/ bandwidth) and report it beside every peak.
 
 Every function takes one ``Result`` (fields ``t`` (s), ``force`` (N, positive opposing
 penetration), ``depth`` (m), ``velocity`` (m/s), ``nose`` (static) and ``rho0`` (kg/m³)) and is
