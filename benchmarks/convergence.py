@@ -18,7 +18,7 @@ early history (first 10 µs).
 ``--budget`` switches one candidate error source at a time at the budget resolutions and
 prints the change of each force.  ``--cfls`` measures each force against the time step at each
 of ``--resolutions`` (step independence).  ``--transfer`` picks the particle-grid transfer
-(``apic``, ``pic``, ``flip:0.95``, ``fmpm:K``); ``--dtype float32`` runs at the calibration's
+(``apic``, ``pic``, ``flip:0.95``, ``fmpm:K``, ``afmpm:K`` for ``FMPM(K, affine=True)``); ``--dtype float32`` runs at the calibration's
 precision.
 
     .venv/bin/python benchmarks/convergence.py                           # default contact
@@ -84,7 +84,10 @@ def parse_transfer(text):
         return jaxpen.PICFLIP(float(arg or 0.95))
     if name == "fmpm":
         return jaxpen.FMPM(int(arg or 3))
-    raise argparse.ArgumentTypeError(f"unknown transfer {text!r}: apic, pic, flip:F or fmpm:K")
+    if name == "afmpm":
+        return jaxpen.FMPM(int(arg or 3), affine=True)
+    raise argparse.ArgumentTypeError(
+        f"unknown transfer {text!r}: apic, pic, flip:F, fmpm:K or afmpm:K (affine FMPM)")
 
 
 DTYPE = ["float64"]
@@ -199,6 +202,7 @@ def convergence(args):
               + ", ".join(f"{k} {v:.4g}" for k, v in rows[c].items() if not isinstance(v, list)),
               flush=True)
     summary = render(rows, costs, args.contact)
+    summary["label"] = f"{args.transfer!r}, {args.dtype}"
     return summary
 
 
@@ -298,7 +302,7 @@ def main():
     ap.add_argument("--contact", default="penalty", choices=sorted(CONTACTS))
     ap.add_argument("--budget", action="store_true", help="switch one error source at a time")
     ap.add_argument("--transfer", default=jaxpen.APIC(), type=parse_transfer,
-                    help="particle-grid transfer: apic (default), pic, flip:F, fmpm:K")
+                    help="particle-grid transfer: apic (default), pic, flip:F, fmpm:K, afmpm:K")
     ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
                     help="step study: these cfl values at each resolution")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])

@@ -35,10 +35,8 @@ __all__ = ["AbstractTransfer", "APIC", "PICFLIP", "FMPM"]
 class AbstractTransfer(eqx.Module):
     """The particle–grid velocity transfer of the MPM step (static: a change recompiles)."""
 
-    @property
-    @abc.abstractmethod
-    def affine(self) -> bool:
-        """True when the particles carry APIC's affine matrix ``C`` (1/s) through the transfer."""
+    # Every transfer has the static field ``affine``: True when the particles carry APIC's
+    # affine matrix ``C`` (1/s) through the transfer.
 
     @property
     def needs_start_velocity(self) -> bool:
@@ -78,9 +76,7 @@ class APIC(AbstractTransfer):
     grid keeps every affine velocity field exactly; what is not affine over a cell is still
     smoothed at every round trip."""
 
-    @property
-    def affine(self) -> bool:
-        return True
+    affine: bool = eqx.field(static=True, default=True, init=False)
 
     def particle_velocity(self, old, new, start):
         del old, start
@@ -97,9 +93,7 @@ class PICFLIP(AbstractTransfer):
 
     flip: float = eqx.field(static=True, default=0.95, converter=float)
 
-    @property
-    def affine(self) -> bool:
-        return False
+    affine: bool = eqx.field(static=True, default=False, init=False)
 
     @property
     def needs_start_velocity(self) -> bool:
@@ -123,18 +117,22 @@ class FMPM(AbstractTransfer):
     The start-of-step grid velocity is ``Σ_{l=1..k} (I − S⁺S)^{l−1} p/m_L``: the truncated
     series of the consistent mass matrix's inverse, so that the round trip of a field the grid
     can represent approaches the identity as ``k`` grows and the per-step loss falls with it.
-    The particles then take the updated grid velocity (PIC), without FLIP's noise.
+    The round trip's gain ``1 − (1 − λ)^k`` stays in [0, 1] for every mode (``λ`` in [0, 1]
+    an eigenvalue of ``S⁺S``): no order creates energy.  The particles then take the updated
+    grid velocity, without FLIP's noise.
+
+    With ``affine=True`` the round trip is APIC's (each particle carries ``v`` and ``C``), whose
+    ``S⁺S`` also lies between 0 and the identity, so the same series applies: ``order=1`` is
+    then APIC, and affine fields are kept exactly at every order.
 
     Attributes:
         order: ``k >= 1``, the number of series terms; ``k - 1`` extra round trips per step.
-            ``order=1`` is PIC.
+            ``order=1`` is PIC (APIC with ``affine``).
+        affine: the particles carry APIC's affine matrix through the transfer.
     """
 
     order: int = eqx.field(static=True, default=3)
-
-    @property
-    def affine(self) -> bool:
-        return False
+    affine: bool = eqx.field(static=True, default=False)
 
     def grid_velocity(self, lumped, round_trip):
         term, total = lumped, lumped

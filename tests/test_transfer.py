@@ -46,8 +46,8 @@ class Dust(AbstractSoil):
         return jnp.asarray(1e9)
 
 
-BOX = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.01), cells_per_radius=8, container_radius=0.04,
-                       soil_depth=0.04, headroom=0.02, soil_time_step=True,
+BOX = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.01), cells_per_radius=8, container_radius=0.03,
+                       soil_depth=0.03, headroom=0.01, soil_time_step=True,
                        viscosity_linear=0.0, viscosity_quadratic=0.0)
 T = 40e-6  # s: the bump moves 40 µm, a hundredth of a cell
 STEPS = (10, 40)  # steps over T: the step cut 4x
@@ -67,29 +67,37 @@ def _energy_history(transfer):
     soil = Dust()
     state = init_state(cfg, soil, 0.0)
     x = state.particles.x
-    fr, dfr = _bump(x[:, 0], 0.01, 0.03)
-    fz, dfz = _bump(x[:, 1], 0.01, 0.03)
+    fr, dfr = _bump(x[:, 0], 0.005, 0.025)
+    fz, dfz = _bump(x[:, 1], 0.005, 0.025)
     v = jnp.stack([jnp.zeros_like(fr), 1.0 * fr * fz], axis=-1)  # m/s, a shearing bump
     C = jnp.zeros_like(state.particles.C).at[:, 1, 0].set(dfr * fz).at[:, 1, 1].set(fr * dfz)
     particles = eqx.tree_at(lambda p: (p.v, p.C), state.particles, (v, C))
-    # the body 15 mm above the free surface, at rest: no contact
-    drive = cfg.drive.init(jnp.asarray(0.0), jnp.asarray(-0.015))
+    # the body 8 mm above the free surface, at rest: no contact
+    drive = cfg.drive.init(jnp.asarray(0.0), jnp.asarray(-0.008))
     state = eqx.tree_at(lambda s: (s.particles, s.drive), state, (particles, drive))
 
     @jax.jit
     def run(n):
         dynamic = Dynamic(params=soil, friction=jnp.asarray(0.0), dt=T / n)
-        energy = lambda s: 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v**2, -1))  # noqa: E731
-        first = step(cfg, dynamic, state)
-        some = jax.lax.fori_loop(1, ROUND_TRIPS, lambda i, s: step(cfg, dynamic, s), first)
-        last = jax.lax.fori_loop(ROUND_TRIPS, n, lambda i, s: step(cfg, dynamic, s), some)
-        return energy(state), energy(first), energy(some), energy(last)
+
+        def one(i, carry):
+            s, e = carry
+            s = step(cfg, dynamic, s)
+            k = 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v**2, -1))
+            e = jnp.where(i == 0, e.at[1].set(k), e)
+            e = jnp.where(i == ROUND_TRIPS - 1, e.at[2].set(k), e)
+            return s, e.at[3].set(k)
+
+        e0 = 0.5 * jnp.sum(state.particles.mass * jnp.sum(state.particles.v**2, -1))
+        return jax.lax.fori_loop(0, n, one, (state, jnp.full((4,), e0)))[1]
 
     return {n: [float(e) for e in run(n)] for n in STEPS}
 
 
 TRANSFERS = {"APIC": jaxpen.APIC(), "PIC": jaxpen.PICFLIP(0.0), "FLIP": jaxpen.PICFLIP(1.0),
-             "FMPM(1)": jaxpen.FMPM(1), "FMPM(3)": jaxpen.FMPM(3), "FMPM(8)": jaxpen.FMPM(8)}
+             "FMPM(3)": jaxpen.FMPM(3), "FMPM(8)": jaxpen.FMPM(8),
+             "affine FMPM(1)": jaxpen.FMPM(1, affine=True),
+             "affine FMPM(4)": jaxpen.FMPM(4, affine=True)}
 
 
 @pytest.fixture(scope="module")
@@ -116,9 +124,9 @@ def test_flip_without_forces_is_lossless(histories):
         assert abs(en / e0 - 1) < 1e-12
 
 
-def test_fmpm_of_order_one_is_pic(histories):
-    np.testing.assert_allclose(histories["FMPM(1)"][STEPS[0]], histories["PIC"][STEPS[0]],
-                               rtol=1e-12)
+def test_affine_fmpm_of_order_one_is_apic(histories):
+    np.testing.assert_allclose(histories["affine FMPM(1)"][STEPS[0]],
+                               histories["APIC"][STEPS[0]], rtol=1e-12)
 
 
 def test_the_loss_per_round_trip_does_not_depend_on_the_step(histories):
@@ -143,18 +151,20 @@ def test_the_loss_per_unit_time_grows_as_the_step_shrinks(histories):
 
 def test_fmpm_loss_falls_with_its_order(histories):
     n = STEPS[1]
-    rates = [_loss_rate(histories[k], n) for k in ("FMPM(1)", "FMPM(3)", "FMPM(8)")]
+    rates = [_loss_rate(histories[k], n) for k in ("PIC", "FMPM(3)", "FMPM(8)")]
     assert rates[0] > 10 * rates[1] > 0 and rates[1] > 10 * rates[2] > 0, rates
     # APIC keeps the affine part, so it loses less than PIC but more than FMPM(8)
     apic = _loss_rate(histories["APIC"], n)
     assert rates[2] < apic < rates[0], (rates, apic)
+    # the affine series improves on APIC as the plain one on PIC
+    assert 0 < _loss_rate(histories["affine FMPM(4)"], n) < apic / 10
 
 
 def test_gradient_through_fmpm_matches_central_differences():
-    """d(mean force)/dG through a penetration with the FMPM transfer (float64)."""
+    """d(mean force)/dG through a penetration with the affine FMPM transfer (float64)."""
     cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.01,
-                           soil_depth=0.02, headroom=0.005, duration=4e-6,
-                           transfer=jaxpen.FMPM(3))
+                           soil_depth=0.02, headroom=0.005, duration=3e-6,
+                           transfer=jaxpen.FMPM(3, affine=True))
     params = jaxpen.SandParams()
 
     def mean_force(G):

@@ -90,9 +90,9 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     m = P.mass[:, None, None] * w
     vr_p, vz_p = P.v[:, 0, None, None], P.v[:, 1, None, None]
     transfer = config.transfer
+    dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
     if transfer.affine:
         C = P.C
-        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
         vr_p = vr_p + C[:, 0, 0, None, None] * dxr + C[:, 0, 1, None, None] * dxz
         vz_p = vz_p + C[:, 1, 0, None, None] * dxr + C[:, 1, 1, None, None] * dxz
     channels = [m, m * vr_p, m * vz_p, f_r, f_z]
@@ -113,11 +113,18 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     fixed = jnp.stack([fix_r, jnp.zeros_like(fix_z)], axis=-1)
     r_signs = jnp.asarray([-1.0, 1.0], dtype)
 
+    kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
+
     def round_trip(v_nodal):
-        # S+S v: the nodal field read at the particles, scattered back mass-weighted.
+        # S+S v: the nodal field read at the particles (with its affine part for an affine
+        # transfer), scattered back mass-weighted.
         at_nodes = g2p(lay, base, v_nodal.reshape(lay.rows, lay.cols, 2), r_signs)
-        v_p = jnp.einsum("nab,nabk->nk", w, at_nodes)
-        back = p2g(lay, base, m[..., None] * v_p[:, None, None, :], r_signs)
+        v_p = jnp.einsum("nab,nabk->nk", w, at_nodes)[:, None, None, :]
+        if transfer.affine:
+            c_r = kinv * jnp.einsum("nab,nabk->nk", w * dxr, at_nodes)  # (N, 2): dv_k/dr
+            c_z = kinv * jnp.einsum("nab,nabk->nk", w * dxz, at_nodes)  # (N, 2): dv_k/dz
+            v_p = v_p + c_r[:, None, None, :] * dxr[..., None] + c_z[:, None, None, :] * dxz[..., None]
+        back = p2g(lay, base, m[..., None] * v_p, r_signs)
         return jnp.where(fixed, 0.0, back.reshape(n_nodes, 2) * inv_m[:, None])
 
     lumped = jnp.where(fixed, 0.0, grid[:, 1:3] * inv_m[:, None])
@@ -169,7 +176,6 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     # form them all in ONE reduction (kernels x fields) instead of a reduction per sum.
     kernels = [w, dNr, dNz]
     if transfer.affine:
-        dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
         kernels += [w * dxr, w * dxz]
     n_p = w.shape[0]
     K = jnp.stack(kernels, axis=-1).reshape(n_p, 9, -1, 1)
@@ -180,7 +186,6 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     v_new = transfer.particle_velocity(
         P.v, v_pic, sums[:, 0, 2:4] if transfer.needs_start_velocity else None)
     if transfer.affine:
-        kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
         C_new = kinv * jnp.swapaxes(sums[:, 3:5, :2], 1, 2)
     else:
         C_new = P.C
