@@ -28,6 +28,7 @@ import abc
 from typing import Callable
 
 import equinox as eqx
+import jax
 
 __all__ = ["AbstractTransfer", "APIC", "PICFLIP", "FMPM"]
 
@@ -135,11 +136,13 @@ class FMPM(AbstractTransfer):
     affine: bool = eqx.field(static=True, default=False)
 
     def grid_velocity(self, lumped, round_trip):
-        term, total = lumped, lumped
-        for _ in range(self.order - 1):
+        def one_term(_, carry):
+            term, total = carry
             term = term - round_trip(term)
-            total = total + term
-        return total
+            return term, total + term
+
+        # a loop, not an unrolled sum: the step compiles one round trip whatever the order
+        return jax.lax.fori_loop(0, self.order - 1, one_term, (lumped, lumped))[1]
 
     def particle_velocity(self, old, new, start):
         del old, start
