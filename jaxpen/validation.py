@@ -1,6 +1,8 @@
 """Validation of what a user can give, before any compute: one place per input kind, shared by
 the Python API (:meth:`SimConfig.validate`, :func:`jaxpen.simulate`), the ``jaxpen`` command and
-``jaxpen-calibrate``.  The soil constants check themselves (:func:`jaxpen.soil.check_params`).
+``jaxpen-calibrate``.  The soil constants check themselves (:func:`jaxpen.soil.check_params`),
+and a :class:`~jaxpen.SimConfig` is checked beside its class (:func:`jaxpen.config.config_problems`,
+re-exported here with the limits it states); this module imports them, never the reverse.
 
 Every check raises ``ValueError`` with one line that names the input, its value and the fix.
 The stated limits (SI units):
@@ -29,10 +31,14 @@ import math
 import os
 import sys
 import tempfile
-import warnings
 from typing import NamedTuple
 
 import numpy as np
+
+# The configuration's own checks and limits live beside SimConfig; re-exported here.
+from .config import (HALF_ANGLE_RANGE, MIN_CELLS_PER_RADIUS, MIN_TRAVEL_CELLS, RADIUS_RANGE,
+                     VELOCITY_RANGE, CoarseResolutionWarning, _HALF_ANGLE_HINT, cfl_time_step,
+                     check_velocity, config_problems, layout, validate_config)
 
 __all__ = [
     "VELOCITY_RANGE", "FRICTION_MAX", "RADIUS_RANGE", "HALF_ANGLE_RANGE", "MIN_CELLS_PER_RADIUS",
@@ -44,23 +50,8 @@ __all__ = [
     "OneLineParser", "arg_number",
 ]
 
-#: Impact velocities the soil model is meant for, m/s.  Below 1 m/s the penetration is
-#: quasi-static (gravity and bearing capacity, which the model omits, govern it); above 2 km/s
-#: the linear shock adiabat D = A + B·U is extrapolated far beyond the tests it was fitted to.
-VELOCITY_RANGE = (1.0, 2000.0)
 #: Largest Coulomb friction coefficient accepted (sand on steel is 0.2–0.6).
 FRICTION_MAX = 2.0
-#: Body radii accepted, m.
-RADIUS_RANGE = (1e-3, 1.0)
-#: Cone half-angles accepted, degrees: a 5° cone is 11 radii long with a needle tip no
-#: practical grid resolves (Cx 49.8 at 0.5°); above 85° use a flat nose.
-HALF_ANGLE_RANGE = (5.0, 85.0)
-#: Fewest cells per body radius that the commands accept (the Python API warns below it).
-MIN_CELLS_PER_RADIUS = 3
-#: The body must cross at least this fraction of a cell, ``velocity × duration >= h / 4``: a
-#: floor against runs orders of magnitude too short (R = 5 m for 20 µs crossed 0.3 % of a cell
-#: and read 4.3e13 N); a quasi-steady value needs far more (:func:`quasi_steady_note`).
-MIN_TRAVEL_CELLS = 0.25
 #: Memory budget of one command (bytes); above it ``jaxpen`` and ``jaxpen-calibrate`` refuse
 #: to start unless ``--force``.
 MEMORY_BUDGET = 8 * 2**30
@@ -79,17 +70,11 @@ HINTS = {
     "velocity": "the soil model's range (quasi-static below 1 m/s, beyond its fitted shock "
                 "adiabat above 2 km/s)",
     "radius": "give it in metres (1 cm = 0.01); a continuum of sand needs a body >> a grain",
-    "half_angle": "a thinner cone is a needle no practical grid resolves, a blunter one is a "
-                  "flat nose (--nose flat)",
+    "half_angle": _HALF_ANGLE_HINT,
     "friction": "a Coulomb coefficient (sand on steel 0.2-0.6, 0 = frictionless)",
     "cells_per_radius": f"below {MIN_CELLS_PER_RADIUS} cells per radius the forces are "
                         "resolution-bound (flat nose, 276 m/s: peak 2236 kN at 1, 507 kN at 3)",
 }
-
-
-class CoarseResolutionWarning(UserWarning):
-    """A run below :data:`MIN_CELLS_PER_RADIUS` cells per radius (allowed in the Python API for
-    quick tests; its forces are resolution-bound)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -129,29 +114,6 @@ def _is_traced(x) -> bool:
     return is_traced(x)
 
 
-def check_velocity(velocity, max_velocity: float | None = None) -> np.ndarray:
-    """Concrete impact velocities (m/s, scalar or array): finite, in :data:`VELOCITY_RANGE`
-    and ``<= max_velocity``.  Returns them as a float array."""
-    v = np.asarray(velocity, dtype=float)
-    lo, hi = VELOCITY_RANGE
-    if v.size == 0:
-        raise ValueError("no velocity given")
-    if np.any(~np.isfinite(v)):
-        raise ValueError(f"velocity must be a finite number of m/s (got {v[~np.isfinite(v)][0]})")
-    if np.any(v <= 0):
-        raise ValueError(f"velocity must be > 0 m/s (got min {np.min(v):g}); the body moves "
-                         "into the soil along +z")
-    if np.min(v) < lo or np.max(v) > hi:
-        bad = np.min(v) if np.min(v) < lo else np.max(v)
-        raise ValueError(f"velocity {bad:g} m/s is outside the soil model's range [{lo:g}, "
-                         f"{hi:g}] m/s (quasi-static below, beyond the fitted shock adiabat "
-                         "above)")
-    if max_velocity is not None and np.max(v) > max_velocity:
-        raise ValueError(f"velocity {np.max(v):g} m/s is above config.max_velocity "
-                         f"{max_velocity:g} m/s; raise max_velocity (smaller dt)")
-    return v
-
-
 def check_friction(friction) -> np.ndarray:
     """Concrete Coulomb friction coefficient(s) in ``[0, FRICTION_MAX]``."""
     f = np.asarray(friction, dtype=float)
@@ -163,169 +125,14 @@ def check_friction(friction) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# Configuration (geometry, resolution, time)
+# Runs (the configuration with the soil, the velocity and the friction)
 # ----------------------------------------------------------------------------------------------
-
-_FLOAT_FIELDS = ("container_radius", "soil_depth", "headroom", "duration", "output_interval",
-                 "max_velocity", "cfl", "viscosity_linear", "viscosity_quadratic")
-
-
-def _travel_problem(config, v_min) -> str | None:
-    travel = v_min * config.duration
-    need = MIN_TRAVEL_CELLS * config.h
-    if travel >= need:
-        return None
-    return (f"at {v_min:g} m/s the body moves {travel:.3g} m in duration {config.duration:g} s, "
-            f"{travel / config.h:.2g} of a cell (h = {config.h:.3g} m): the force record would be "
-            f"the first-contact impulse of one cell of soil; lengthen the duration to >= "
-            f"{need / v_min:.3g} s (or raise the velocity or the resolution)")
-
-
-def config_problems(config, velocity=None) -> list[str]:
-    """Every problem of a :class:`~jaxpen.SimConfig` (and of a concrete ``velocity``, m/s), one
-    line each, saying what to change.  Empty: the configuration is usable."""
-    import jax
-
-    from .bodies import AbstractNose
-    from .drives import AbstractDrive
-
-    problems = []
-    if not isinstance(config.nose, AbstractNose):
-        return [f"nose must be a jaxpen nose such as jaxpen.FlatNose(0.01) (got {config.nose!r})"]
-    if not isinstance(config.drive, AbstractDrive):
-        return [f"drive must be a jaxpen drive such as jaxpen.ConstantVelocity() "
-                f"(got {config.drive!r})"]
-    R = config.nose.radius
-    hi = VELOCITY_RANGE[1]
-    if not (math.isfinite(R) and RADIUS_RANGE[0] <= R <= RADIUS_RANGE[1]):
-        problems.append(f"nose radius {R:g} m is outside [{RADIUS_RANGE[0]:g}, "
-                        f"{RADIUS_RANGE[1]:g}] m; give it in metres (1 cm = 0.01)")
-    beta = getattr(config.nose, "half_angle_deg", None)
-    if beta is not None and not HALF_ANGLE_RANGE[0] <= beta <= HALF_ANGLE_RANGE[1]:
-        problems.append(f"cone half-angle {beta:g}° is outside [{HALF_ANGLE_RANGE[0]:g}, "
-                        f"{HALF_ANGLE_RANGE[1]:g}]°; " + HINTS["half_angle"])
-    cpr = config.cells_per_radius
-    if not (isinstance(cpr, (int, np.integer)) and not isinstance(cpr, bool) and cpr >= 1):
-        problems.append(f"cells_per_radius must be an integer >= 1 "
-                        f"(got {config.cells_per_radius!r})")
-    if not (isinstance(config.particles_per_cell, (int, np.integer))
-            and 1 <= config.particles_per_cell <= 8):
-        problems.append(f"particles_per_cell must be an integer in [1, 8] "
-                        f"(got {config.particles_per_cell!r})")
-    for name in _FLOAT_FIELDS + (("dt",) if config.dt is not None else ()):
-        x = getattr(config, name)
-        if not isinstance(x, float) or not math.isfinite(x):
-            problems.append(f"{name} must be a finite number (got {x!r})")
-    times = config.outputs.snapshot_times
-    if not all(isinstance(t, float) and math.isfinite(t) for t in times):
-        problems.append(f"snapshot_times must be finite numbers of s (got {times})")
-    if problems:
-        return problems
-    h = config.h
-    if config.container_radius < R * (1 - 1e-9):
-        problems.append(f"nose radius {R:g} m is wider than container_radius "
-                        f"{config.container_radius:g} m; enlarge the container")
-    if not config.duration > 0 or not 0 < config.output_interval <= config.duration:
-        problems.append("need duration > 0 and 0 < output_interval <= duration "
-                        f"(got {config.duration:g} s, {config.output_interval:g} s)")
-    if config.headroom < 2 * h:
-        problems.append(f"headroom {config.headroom:g} m must be >= 2 cells ({2 * h:g} m)")
-    reach = config.max_velocity * config.duration + 4 * h
-    if config.soil_depth < reach:
-        problems.append(
-            f"soil_depth {config.soil_depth:g} m is too short: the body can reach {reach:g} m "
-            "(max_velocity × duration + 4 cells); deepen the soil or shorten the duration")
-    if not 0 < config.cfl <= 1:
-        problems.append(f"cfl must lie in (0, 1] (got {config.cfl:g})")
-    if config.viscosity_linear < 0 or config.viscosity_quadratic < 0:
-        problems.append("artificial-viscosity coefficients must be >= 0")
-    from .transfer import AbstractTransfer
-    if not isinstance(config.transfer, AbstractTransfer):
-        problems.append(f"transfer must be a jaxpen transfer (APIC(), PICFLIP(flip=0.95), "
-                        f"FMPM(order=3)), got {config.transfer!r}")
-    else:
-        problems.extend(config.transfer.problems())
-    if not 0 < config.max_velocity <= hi:
-        problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
-    from .contact import AbstractContact, ParticlePenalty
-    if not isinstance(config.contact, AbstractContact):
-        problems.append(f"contact must be a jaxpen contact (ParticlePenalty(), NodeBandContact(), "
-                        f"ParticleDetectedNodeContact()), got {config.contact!r}")
-    elif isinstance(config.contact, ParticlePenalty):
-        c = config.contact
-        if not (0 < c.stiffness <= 1.0 and c.damping >= 0 and 0 <= c.half_size <= 1.0):
-            problems.append(f"ParticlePenalty needs 0 < stiffness <= 1 (omega dt; stable below 2 "
-                            f"with the soil's own stiffness), damping >= 0 and 0 <= half_size <= 1 "
-                            f"(got {c!r})")
-    if config.volumetric not in ("cell", "particle"):
-        problems.append(f"volumetric must be 'cell' or 'particle' (got {config.volumetric!r})")
-    if not (np.isfinite(config.mass_floor) and config.mass_floor >= 0):
-        problems.append(f"mass_floor must be a finite number >= 0 (got {config.mass_floor!r})")
-    if config.dtype not in ("float64", "float32"):
-        problems.append(f"dtype must be 'float64' or 'float32' (got {config.dtype!r})")
-    elif config.dtype == "float64" and not jax.config.jax_enable_x64:
-        problems.append("dtype 'float64' needs jax.config.update('jax_enable_x64', True) before "
-                        "any JAX work (or dtype='float32'); without it the run would be float32")
-    bins = config.outputs.pressure_bins
-    if not (isinstance(bins, (int, np.integer)) and bins >= 0):
-        problems.append(f"pressure_bins must be an integer >= 0 (got {bins!r})")
-    elif bins > 0:
-        try:
-            config.nose.head_arc_length
-        except NotImplementedError:
-            problems.append(f"pressure_bins needs a nose with an arc length; "
-                            f"{type(config.nose).__name__} has none: set Outputs(pressure_bins=0)")
-    bad = [t for t in times if not 0 <= t <= config.duration * (1 + 1e-9)]
-    if bad:
-        problems.append(f"snapshot_times {bad} lie outside [0, duration = {config.duration:g} s]; "
-                        "request times within the run or lengthen the duration")
-    from .rod import MeasuringRod
-    if config.soil_time_step and isinstance(config.drive, MeasuringRod):
-        problems.append("soil_time_step needs a rigid body (ConstantVelocity or FreeFlight): "
-                        "the measuring rod's sub-steps per soil step are static; use "
-                        "soil_time_step=False with a rod")
-    if config.soil_time_step and config.dt is not None:
-        problems.append(f"soil_time_step steps at cfl of the soil's own limit, and dt = "
-                        f"{config.dt:g} s fixes the step: give one of them (dt=None or "
-                        "soil_time_step=False)")
-    if not problems and config.dt is not None:
-        from .config import cfl_time_step
-        with jax.ensure_compile_time_eval():
-            limit = cfl_time_step(config)
-        if not 0 < config.dt <= limit:
-            problems.append(f"dt = {config.dt:g} s is above the CFL limit {limit:g} s "
-                            f"(cfl {config.cfl:g}); use dt <= {limit:g} or dt=None")
-    if velocity is not None:
-        try:
-            v = check_velocity(velocity, config.max_velocity)
-        except ValueError as err:
-            problems.append(str(err))
-        else:
-            if not problems:
-                travel = _travel_problem(config, float(np.min(v)))
-                if travel:
-                    problems.append(travel)
-    return problems
-
-
-def validate_config(config, velocity=None) -> None:
-    """Raise ``ValueError`` listing :func:`config_problems`; warn
-    (:class:`CoarseResolutionWarning`) below :data:`MIN_CELLS_PER_RADIUS` cells per radius."""
-    problems = config_problems(config, velocity)
-    if problems:
-        raise ValueError("invalid SimConfig: " + "; ".join(problems))
-    if config.cells_per_radius < MIN_CELLS_PER_RADIUS:
-        warnings.warn(f"{config.cells_per_radius} cells per radius is below the stated minimum "
-                      f"{MIN_CELLS_PER_RADIUS}: forces are resolution-bound (the commands refuse "
-                      "this)", CoarseResolutionWarning, stacklevel=3)
-
 
 def _time_step_problem(config, params) -> str | None:
     """The time step is sized for one wave speed (the paper's sand unless
     ``config.wave_speed``): refuse a stiffer soil that would break the CFL limit (estimated)
     before running it."""
     from .analytic import max_wave_speed
-    from .config import layout
     import dataclasses
 
     from .soil import SandParams
@@ -336,7 +143,7 @@ def _time_step_problem(config, params) -> str | None:
         return None  # a batch of constants (vmap): checked member by member elsewhere
     lay = layout(config)
     if config.soil_time_step:
-        from .config import cfl_time_step, max_wave_speed as bound_of
+        from .config import max_wave_speed as bound_of
         c = max_wave_speed(config.max_velocity, params)
         bound = bound_of(config)
         if c > bound * (1.0 + 1e-6):
@@ -461,7 +268,6 @@ def _duration(s):
 def estimate_cost(config, batch: int = 1, tangents: int = 0) -> Cost:
     """Particles, steps, memory (bytes) and time (s) of ``batch`` forward runs of ``config``
     (``tangents``: forward-mode tangents carried, e.g. the free constants of a jacfwd)."""
-    from .config import layout
     lay = layout(config)
     n = len(lay.particles)
     steps = lay.n_out * lay.steps_per_output
