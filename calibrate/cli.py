@@ -239,10 +239,9 @@ def main(argv=None) -> int:
     import jax
     jax.config.update("jax_enable_x64", True)  # calibration runs in float64: the gradient checks and LM steps need it
 
-    from jaxpen.soil import SandParams
+    from jaxpen.soil import SandParams, load_soil
 
     from . import data as data_mod
-    from jaxpen.soil_model import load_soil
 
     from .fit import fit
     from .state import StateMismatch

@@ -32,8 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpen.soil import SandParams
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil, SandParams
 
 from .console import refusal_line, short_reason
 from .data import TestSet
@@ -187,7 +186,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         model: a :class:`Model` or its name (``"analytic"``, ``"piston"``, ``"mpm"``).
         free: the fitted constants (default: ``base``'s ``default_free``).
         start: starting values of (some of) the free constants; ``base`` (default: the paper's
-            sand, any :class:`~jaxpen.soil_model.AbstractSoil`) gives the rest.
+            sand, any :class:`~jaxpen.soil.AbstractSoil`) gives the rest.
         optimizer, learning_rate: ``"lm"`` (Levenberg–Marquardt), ``"adam"`` (its step in
             ``u``, log / logit units) or ``"lbfgs"`` (optax).
         max_iter, state_dir, resume: iterations in all (a resumed fit's included); where the

@@ -12,8 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpen.soil import SandParams
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil, SandParams
 
 __all__ = ["ParameterSpace", "DEFAULT_FREE", "TRANSFORMS"]
 
@@ -31,7 +30,7 @@ class ParameterSpace:
         free: names of the free constants of the soil model, e.g. ``("M", "n", "A", "B")``
             (the model's ``fit_transforms`` name the ones it can fit).
         base: the soil whose other constants stay fixed (default the paper's sand); any
-            :class:`~jaxpen.soil_model.AbstractSoil`.
+            :class:`~jaxpen.soil.AbstractSoil`.
         bounds: optional overrides ``{name: (lo, hi)}`` (logit) or ``{name: None}`` (log).
     """
 

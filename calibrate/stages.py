@@ -31,8 +31,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpen.soil import SandParams
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil, SandParams
 
 from .console import trial_events
 from .data import TestSet
@@ -372,7 +371,7 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
             ``default_free``).
         start: starting values of the first stage.
         base: the soil of the constants held fixed, any
-            :class:`~jaxpen.soil_model.AbstractSoil` (default: the paper's sand).
+            :class:`~jaxpen.soil.AbstractSoil` (default: the paper's sand).
         state_dir: folder of the stage folders and ``stages.json`` (``None``: nothing saved).
         resume: skip the stages recorded as finished and resume the interrupted one.
         progress: per-iteration progress of every stage.

@@ -10,7 +10,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil
 
 from .data import TestSet
 

@@ -2,8 +2,10 @@
 
 The public API; everything else lives in private or topical modules:
 
-* soil models: the interface :class:`AbstractSoil` (:mod:`jaxpen.soil_model`), Grigoryan's
-  sand :class:`SandParams` (:mod:`jaxpen.soil`, the default), :class:`TabulatedSoil` (a tabulated
+* soil models (:mod:`jaxpen.soil`): the interface :class:`AbstractSoil`
+  (:mod:`jaxpen.soil.interface`, also ``jaxpen.soil_model``), Grigoryan's sand
+  :class:`SandParams` (:mod:`jaxpen.soil.grigoryan`, the default; its functions are
+  ``jaxpen.soil.<name>``), :class:`TabulatedSoil` (:mod:`jaxpen.soil.tabulated`, a tabulated
   loading curve with Drucker–Prager strength); :func:`load_soil` reads one from JSON;
 * the 2D axisymmetric MPM solver: :class:`SimConfig`, noses, drives, :func:`simulate`,
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
@@ -18,11 +20,13 @@ The public API; everything else lives in private or topical modules:
   :mod:`jaxpen.plots`.
 """
 
+import sys as _sys
+
 from ._xla import apply_defaults as _apply_xla_defaults
 
 _apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
 
-from . import analytic, convergence, problems, signals, soil, soil_model
+from . import analytic, convergence, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import Outputs, SimConfig
 from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
@@ -30,10 +34,15 @@ from .drives import AbstractDrive, ConstantVelocity, FreeFlight
 from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
 from .simulation import Result, UnstableRunError, simulate
-from .soil import SandParams
-from .soil_model import AbstractSoil, load_soil
-from .tabulated_soil import TabulatedSoil
+from .soil import AbstractSoil, SandParams, TabulatedSoil, load_soil
+from .soil import interface as soil_model, tabulated as tabulated_soil
 from .transfer import APIC, FMPM, PICFLIP, AbstractTransfer
+
+# The modules' earlier flat paths stay importable (``from jaxpen.soil_model import
+# AbstractSoil``): each is the module it moved to.
+for _old, _module in {"soil_model": soil_model, "tabulated_soil": tabulated_soil}.items():
+    _sys.modules[f"{__name__}.{_old}"] = _module
+del _old, _module
 
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
@@ -43,3 +52,4 @@ __all__ = [
     "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",
 ]
 __version__ = "0.1.0"
+

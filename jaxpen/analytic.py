@@ -10,7 +10,7 @@
 
 Every function is differentiable with respect to every field of :class:`~jaxpen.soil.SandParams`
 and vmaps over its velocity argument.  The uniaxial path, the piston shock and the wave-speed bound
-take any soil model (:class:`~jaxpen.soil_model.AbstractSoil`: its loading curve, strength, shear
+take any soil model (:class:`~jaxpen.soil.AbstractSoil`: its loading curve, strength, shear
 modulus and relief slope); the penetration relations (3.1)–(3.3) are the paper's, for its sand.  Root solves use ``optimistix.root_find`` with
 ``optimistix.Bisection``; their derivatives come from the implicit function theorem (optimistix'
 default ``ImplicitAdjoint``), never from unrolling the iterations.
@@ -29,8 +29,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from ._util import is_traced
-from .soil import SandParams
-from .soil_model import AbstractSoil
+from .soil import AbstractSoil, SandParams
 
 __all__ = [
     "ShockState",

@@ -175,8 +175,7 @@ def _check_args(args):
 
 def _prepare(args, velocities, snapshot_times=()):
     """The run's config and soil, every check done and the cost printed (``ValueError``)."""
-    from .soil import SandParams
-    from .soil_model import load_soil
+    from .soil import SandParams, load_soil
 
     _check_args(args)
     params = load_soil(args.soil) if args.soil else SandParams()

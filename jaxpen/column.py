@@ -2,7 +2,7 @@
 
 A staggered von Neumann–Richtmyer scheme: node positions and velocities (leapfrog, velocities at
 half steps), cell-centred soil state (density, the soil model's history, deviator).  The soil
-model is any :class:`~jaxpen.soil_model.AbstractSoil` (default Grigoryan's sand): pressure on
+model is any :class:`~jaxpen.soil.AbstractSoil` (default Grigoryan's sand): pressure on
 the loading / relief branch from its history (``compress``), the Jaumann deviator update (no
 spin in 1D) and radial return onto its strength (``deviator_update``).  Shocks are captured with a linear + quadratic artificial bulk viscosity
 acting on compression only.
@@ -36,9 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .soil import SandParams
 from ._util import is_traced, safe_sqrt
-from .soil_model import AbstractSoil
+from .soil import AbstractSoil, SandParams
 
 __all__ = ["ColumnConfig", "ColumnResult", "piston", "time_step", "front_position",
            "plateau_mean"]

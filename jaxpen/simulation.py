@@ -13,7 +13,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import soil, validation
-from .soil_model import AbstractSoil
+from .soil import AbstractSoil
 from .bodies import AbstractNose
 from .config import SimConfig, layout
 from .mpm import Dynamic, init_state, step
@@ -155,7 +155,7 @@ def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276
     Args:
         config: static configuration (a new one recompiles).
         params: the soil model with its constants (traced), any
-            :class:`~jaxpen.soil_model.AbstractSoil`; default the paper's sand.
+            :class:`~jaxpen.soil.AbstractSoil`; default the paper's sand.
         velocity: impact (or constant) body speed, m/s, in ``validation.VELOCITY_RANGE``,
             <= ``config.max_velocity`` and crossing half a cell within ``config.duration``.
         friction: Coulomb friction coefficient between body and soil (traced), in

@@ -15,7 +15,7 @@ import calibrate
 import jaxpen
 from calibrate.data import Measurement, TestSet
 from jaxpen import SandParams, TabulatedSoil, analytic, column
-from jaxpen.soil_model import AbstractSoil, SOIL_MODELS, load_soil, soil_from_dict
+from jaxpen.soil.interface import AbstractSoil, SOIL_MODELS, load_soil, soil_from_dict
 
 T = TabulatedSoil()
 

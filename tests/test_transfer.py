@@ -16,7 +16,7 @@ import pytest
 
 import jaxpen
 from jaxpen.mpm import Dynamic, init_state, step
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil
 
 from helpers import central_difference
 

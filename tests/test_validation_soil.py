@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpen.soil_model import constant_names
+from jaxpen.soil.interface import constant_names
 from jaxpen import soil
 from jaxpen.soil import SandParams
 

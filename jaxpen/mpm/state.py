@@ -7,13 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PyTree
 
-from ..soil_model import AbstractSoil
+from ..soil import AbstractSoil
 from ..config import SimConfig, layout
 
 
 class Dynamic(eqx.Module):
     """Traced inputs of a run: the soil model with its constants (any
-    :class:`~jaxpen.soil_model.AbstractSoil`), the Coulomb friction coefficient and the time
+    :class:`~jaxpen.soil.AbstractSoil`), the Coulomb friction coefficient and the time
     step, s (the layout's, or with ``SimConfig(soil_time_step=True)`` the one that follows the
     soil constants)."""
 
@@ -32,7 +32,7 @@ class Particles(eqx.Module):
         mass: per-radian mass ``rho0 A_p r_p``, kg/rad, shape (N,).
         rho: density, kg/m³, shape (N,).
         history: the soil model's history variables (its
-            :meth:`~jaxpen.soil_model.AbstractSoil.initial_history`: for Grigoryan's sand the
+            :meth:`~jaxpen.soil.AbstractSoil.initial_history`: for Grigoryan's sand the
             largest density reached and the loading curve there), arrays of leading axis N.
         s: deviator (s_rr, s_zz, s_thth, s_rz), Pa, shape (N, 4).
         p: pressure including the artificial viscosity, Pa, shape (N,).

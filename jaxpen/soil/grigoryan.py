@@ -1,6 +1,6 @@
 """Grigoryan's model of soft soil (sand), as pure differentiable JAX functions, and
 :class:`SandParams`, its implementation of the soil-model interface
-:class:`jaxpen.soil_model.AbstractSoil` (the default soil of every solver).
+:class:`jaxpen.soil.AbstractSoil` (the default soil of every solver).
 
 Every function broadcasts over arrays of densities / pressures and is differentiable with
 respect to every field of :class:`SandParams`.  Conventions (docs/design.md): SI units,
@@ -34,9 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._util import as_float_array as _array, safe_sqrt
-from .soil_model import AbstractSoil, radial_return as _radial_return, register_soil
-from .soil_model import batch_problems, second_invariant
+from .._util import as_float_array as _array, safe_sqrt
+from .interface import AbstractSoil, radial_return as _radial_return, register_soil
+from .interface import batch_problems, second_invariant
 
 __all__ = [
     "SandParams",
@@ -563,7 +563,7 @@ def radial_return(s: ArrayLike, p: ArrayLike, params: SandParams) -> Array:
         p: pressure, shape ``(...)``, Pa.
 
     Returns:
-        The returned deviator, shape ``(..., 4)``, Pa (:func:`jaxpen.soil_model.radial_return`
+        The returned deviator, shape ``(..., 4)``, Pa (:func:`jaxpen.soil.interface.radial_return`
         with the limit :func:`yield_shear_stress`).
     """
     return _radial_return(s, yield_shear_stress(p, params))

@@ -3,7 +3,7 @@ Drucker–Prager strength — the form that users of commercial hydrocodes' soil
 have data for (a table of pressure against volumetric strain from a uniaxial or hydrostatic
 test, an unloading modulus, a friction line).
 
-It is the second implementation of :class:`jaxpen.soil_model.AbstractSoil`, and so runs through
+It is the second implementation of :class:`jaxpen.soil.AbstractSoil`, and so runs through
 every solver (MPM, 1D column, exact shock, wave-speed bound) and through the calibration without
 any of them knowing it.  The law (docs/design.md, "A second soil model"):
 
@@ -27,8 +27,8 @@ from jaxtyping import Array, Float
 
 import equinox as eqx
 
-from ._util import as_float_array as _array
-from .soil_model import AbstractSoil, batch_problems, register_soil
+from .._util import as_float_array as _array
+from .interface import AbstractSoil, batch_problems, register_soil
 
 __all__ = ["TabulatedSoil", "TabulatedHistory"]
 

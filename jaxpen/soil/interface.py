@@ -16,7 +16,7 @@ its constitutive law.  Every solver of the project talks to the soil through the
 * the calibration (:mod:`calibrate.fit`) fits the fields named in
   :attr:`~AbstractSoil.fit_transforms`.
 
-A newcomer adding a soil model writes one module with one final subclass and registers it in
+A newcomer adding a soil model writes one module (in ``jaxpen/soil/``) with one final subclass and registers it in
 :data:`SOIL_MODELS` (for the commands' ``--soil FILE.json``); nothing else changes.
 Implementations: :class:`jaxpen.SandParams` (Grigoryan's sand, the default) and
 :class:`jaxpen.TabulatedSoil` (a tabulated loading curve with Drucker–Prager strength).
@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
-from ._util import is_traced
+from .._util import is_traced
 
 __all__ = ["AbstractSoil", "SOIL_MODELS", "batch_problems", "constant_names", "register_soil",
            "soil_from_dict",
