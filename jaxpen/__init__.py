@@ -10,9 +10,9 @@ The public API; everything else lives in private or topical modules:
 * the 2D axisymmetric MPM solver: :class:`SimConfig`, noses, drives, :func:`simulate`,
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
-  :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.contact`;
+  :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.mpm.contact`;
 * particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
-  :class:`PICFLIP`, :class:`FMPM`, :mod:`jaxpen.transfer`;
+  :class:`PICFLIP`, :class:`FMPM`, :mod:`jaxpen.mpm.transfer_schemes`;
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; analytic relations and the exact shock:
   :mod:`jaxpen.analytic`; the 1D verification column: :mod:`jaxpen.column`;
@@ -29,18 +29,21 @@ _apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
 from . import analytic, convergence, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import Outputs, SimConfig
-from .contact import AbstractContact, NodeBandContact, ParticleDetectedNodeContact, ParticlePenalty
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
+from .mpm import contact, transfer_schemes as transfer
+from .mpm.contact import (AbstractContact, NodeBandContact, ParticleDetectedNodeContact,
+                          ParticlePenalty)
+from .mpm.transfer_schemes import APIC, FMPM, PICFLIP, AbstractTransfer
 from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
 from .simulation import Result, UnstableRunError, simulate
 from .soil import AbstractSoil, SandParams, TabulatedSoil, load_soil
 from .soil import interface as soil_model, tabulated as tabulated_soil
-from .transfer import APIC, FMPM, PICFLIP, AbstractTransfer
 
 # The modules' earlier flat paths stay importable (``from jaxpen.soil_model import
 # AbstractSoil``): each is the module it moved to.
-for _old, _module in {"soil_model": soil_model, "tabulated_soil": tabulated_soil}.items():
+for _old, _module in {"soil_model": soil_model, "tabulated_soil": tabulated_soil,
+                      "contact": contact, "transfer": transfer}.items():
     _sys.modules[f"{__name__}.{_old}"] = _module
 del _old, _module
 

@@ -205,7 +205,8 @@ _CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
 
 
 def _config(args, max_velocity, snapshot_times=(), soil=None):
-    from . import analytic, contact, problems
+    from . import analytic, problems
+    from .mpm import contact
     from .config import Outputs
     from .drives import ConstantVelocity, FreeFlight
 

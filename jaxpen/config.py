@@ -20,9 +20,9 @@ import numpy as np
 
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
-from .contact import AbstractContact, ParticlePenalty
+from .mpm.contact import AbstractContact, ParticlePenalty
+from .mpm.transfer_schemes import APIC, AbstractTransfer
 from .rod import MeasuringRod
-from .transfer import APIC, AbstractTransfer
 
 __all__ = ["SimConfig", "Outputs"]
 

@@ -16,7 +16,8 @@ from . import soil, validation
 from .soil import AbstractSoil
 from .bodies import AbstractNose
 from .config import SimConfig, layout
-from .mpm import Dynamic, init_state, step
+from .mpm.state import Dynamic, init_state
+from .mpm.step import step
 
 __all__ = ["simulate", "Result", "UnstableRunError", "ContactPressure", "Snapshots"]
 
@@ -296,7 +297,7 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
     unstable = nan | (jax.lax.cummax(cfl) > _CFL_LIMIT)
     contact_pressure = None
     if n_bins:
-        from .contact import pressure_bins
+        from .mpm.contact import pressure_bins
         centres, _, area = pressure_bins(config.nose, n_bins)
         contact_pressure = ContactPressure(
             distance=jnp.asarray(centres, force.dtype), area=jnp.asarray(area, force.dtype),

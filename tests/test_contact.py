@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxpen
-from jaxpen.contact import Body
+from jaxpen.mpm.contact import Body
 
 R = 0.01
 H = 0.001  # grid spacing, m

@@ -9,7 +9,7 @@ import pytest
 
 import jaxpen
 from jaxpen import problems
-from jaxpen.contact import bin_pressure, pressure_bins
+from jaxpen.mpm.contact import bin_pressure, pressure_bins
 
 PARAMS = jaxpen.SandParams()
 TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,

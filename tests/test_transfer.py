@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import jaxpen
-from jaxpen.mpm import Dynamic, init_state, step
+from jaxpen.mpm.state import Dynamic, init_state
+from jaxpen.mpm.step import step
 from jaxpen.soil import AbstractSoil
 
 from helpers import central_difference

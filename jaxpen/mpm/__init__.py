@@ -2,12 +2,11 @@
 
 One concept per module: ``state`` (the pytrees carried by the time loop), ``shapes``
 (quadratic B-spline stencils with the axis mirror), ``transfers`` (particle-to-grid and
-grid-to-particle) and ``step`` (the one pure step function).  The body-soil contact is a
-swappable part of the configuration, :mod:`jaxpen.contact`.  Users call
-:func:`jaxpen.simulate`.
+grid-to-particle), ``transfer_schemes`` (the swappable velocity transfer of
+``SimConfig(transfer=...)``: APIC, PICFLIP, FMPM), ``contact`` (the swappable body-soil contact
+of ``SimConfig(contact=...)``) and ``step`` (the one pure step function,
+:func:`jaxpen.mpm.step.step`).  Users call :func:`jaxpen.simulate`.
+
+This package imports none of its modules: :mod:`jaxpen.config` imports the contact and the
+transfer schemes for its defaults, and the state and the step import the configuration.
 """
-
-from .state import Dynamic, Particles, State, init_state
-from .step import step
-
-__all__ = ["Dynamic", "Particles", "State", "init_state", "step"]

@@ -5,8 +5,8 @@ particle-to-grid (mass, momentum, internal and contact force: one scatter), grid
 slip walls and the axis condition, the grid phase of the contact, grid-to-particle (velocity,
 velocity gradient, hoop rate), then the soil update at the particles (density, history,
 pressure, deviator, artificial viscosity) and the drive.  The contact treatment is the
-swappable ``config.contact`` (:mod:`jaxpen.contact`), the velocity transfer the swappable
-``config.transfer`` (:mod:`jaxpen.transfer`).
+swappable ``config.contact`` (:mod:`jaxpen.mpm.contact`), the velocity transfer the swappable
+``config.transfer`` (:mod:`jaxpen.mpm.transfer_schemes`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 from .._util import safe_sqrt
 from ..config import SimConfig, layout
-from ..contact import Body, bin_pressure
+from .contact import Body, bin_pressure
 from .shapes import stencil
 from .transfers import g2p, p2g
 from .state import Dynamic, State

@@ -36,7 +36,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .bodies import AbstractNose
+from ..bodies import AbstractNose
 
 __all__ = ["AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
            "NodeBandContact", "Body", "ParticleLoads", "GridContact", "bin_pressure",
