@@ -14,8 +14,9 @@ The public API; everything else lives in private or topical modules:
 * particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
   :class:`PICFLIP`, :class:`FMPM`, :mod:`jaxpen.mpm.transfer_schemes`;
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
-* force signals: :mod:`jaxpen.signals`; analytic relations and the exact shock:
-  :mod:`jaxpen.analytic`; the 1D verification column: :mod:`jaxpen.column`;
+* force signals: :mod:`jaxpen.signals`; the verification references (:mod:`jaxpen.reference`):
+  analytic relations and the exact shock :mod:`jaxpen.analytic`, the 1D column
+  :mod:`jaxpen.column`;
 * scale-out: :func:`sharded_vmap`; ParaView output: :mod:`jaxpen.vtk`; figures:
   :mod:`jaxpen.plots`.
 """
@@ -26,7 +27,7 @@ from ._xla import apply_defaults as _apply_xla_defaults
 
 _apply_xla_defaults()  # before anything starts a JAX backend (see jaxpen._xla)
 
-from . import analytic, convergence, problems, signals, soil
+from . import convergence, problems, signals, soil
 from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import Outputs, SimConfig
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
@@ -34,6 +35,7 @@ from .mpm import contact, transfer_schemes as transfer
 from .mpm.contact import (AbstractContact, NodeBandContact, ParticleDetectedNodeContact,
                           ParticlePenalty)
 from .mpm.transfer_schemes import APIC, FMPM, PICFLIP, AbstractTransfer
+from .reference import analytic, column
 from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
 from .simulation import Result, UnstableRunError, simulate
@@ -43,7 +45,8 @@ from .soil import interface as soil_model, tabulated as tabulated_soil
 # The modules' earlier flat paths stay importable (``from jaxpen.soil_model import
 # AbstractSoil``): each is the module it moved to.
 for _old, _module in {"soil_model": soil_model, "tabulated_soil": tabulated_soil,
-                      "contact": contact, "transfer": transfer}.items():
+                      "contact": contact, "transfer": transfer, "analytic": analytic,
+                      "column": column}.items():
     _sys.modules[f"{__name__}.{_old}"] = _module
 del _old, _module
 

@@ -205,8 +205,9 @@ _CONTACTS = {"penalty": "ParticlePenalty", "band": "NodeBandContact",
 
 
 def _config(args, max_velocity, snapshot_times=(), soil=None):
-    from . import analytic, problems
+    from . import problems
     from .mpm import contact
+    from .reference import analytic
     from .config import Outputs
     from .drives import ConstantVelocity, FreeFlight
 
@@ -237,7 +238,7 @@ def _measure(result, width):
 
 def _analytic(args, velocity, params):
     """The paper's estimates for this nose at ``velocity`` (m/s); plain floats."""
-    from . import analytic
+    from .reference import analytic
 
     from .soil import SandParams
 

@@ -159,7 +159,7 @@ def max_wave_speed(config: SimConfig) -> float:
     :func:`jaxpen.analytic.max_wave_speed` of the paper's sand at ``config.max_velocity``."""
     if config.wave_speed is not None:
         return config.wave_speed
-    from .analytic import default_max_wave_speed
+    from .reference.analytic import default_max_wave_speed
     return default_max_wave_speed(config.max_velocity)
 
 

@@ -59,7 +59,7 @@ def piston_face_stress(velocities=(100.0, 276.0, 400.0), params: soil.SandParams
         A ``Figure``: time in µs against compressive face stress in MPa; dashed lines are the
         exact plateau values :func:`jaxpen.analytic.piston_shock`.
     """
-    from . import analytic, column  # local: keep `import jaxpen.plots` light
+    from .reference import analytic, column  # local: keep `import jaxpen.plots` light
 
     params = soil.SandParams() if params is None else params
     fig, ax = plt.subplots(figsize=(6.0, 4.5))

@@ -215,7 +215,7 @@ def time_step(config: SimConfig, params: AbstractSoil) -> Array:
     dtype = jnp.dtype(config.dtype)
     if not config.soil_time_step:
         return jnp.asarray(layout(config).dt, dtype)
-    from .analytic import wave_speed
+    from .reference.analytic import wave_speed
     from .config import cfl_time_step
     c = wave_speed(jnp.asarray(config.max_velocity, dtype), params)
     return cfl_time_step(config, c).astype(dtype)

@@ -132,7 +132,7 @@ def _time_step_problem(config, params) -> str | None:
     """The time step is sized for one wave speed (the paper's sand unless
     ``config.wave_speed``): refuse a stiffer soil that would break the CFL limit (estimated)
     before running it."""
-    from .analytic import max_wave_speed
+    from .reference.analytic import max_wave_speed
     import dataclasses
 
     from .soil import SandParams

@@ -5,12 +5,12 @@ A soil model is an equinox Module whose fields are its constants (JAX arrays: a 
 ``jit``, ``vmap`` and ``grad`` see through, so new values never recompile) and whose methods are
 its constitutive law.  Every solver of the project talks to the soil through these methods only:
 
-* the MPM step (:mod:`jaxpen.mpm.step`) and the 1D column (:mod:`jaxpen.column`) call
+* the MPM step (:mod:`jaxpen.mpm.step`) and the 1D column (:mod:`jaxpen.reference.column`) call
   :meth:`~AbstractSoil.initial_history` once and then, per step and material point,
   :meth:`~AbstractSoil.compress` (pressure on the current branch and the new history) and
   :meth:`~AbstractSoil.deviator_update`;
 * the exact piston shock and the wave-speed bound that sizes every explicit time step
-  (:mod:`jaxpen.analytic`) use :meth:`~AbstractSoil.loading_curve`,
+  (:mod:`jaxpen.reference.analytic`) use :meth:`~AbstractSoil.loading_curve`,
   :meth:`~AbstractSoil.relief_slope`, :meth:`~AbstractSoil.yield_shear_stress` and
   :meth:`~AbstractSoil.density_limit`;
 * the calibration (:mod:`calibrate.fit`) fits the fields named in

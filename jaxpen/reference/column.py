@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._util import is_traced, safe_sqrt
-from .soil import AbstractSoil, SandParams
+from .._util import is_traced, safe_sqrt
+from ..soil import AbstractSoil, SandParams
 
 __all__ = ["ColumnConfig", "ColumnResult", "piston", "time_step", "front_position",
            "plateau_mean"]

@@ -28,8 +28,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from ._util import is_traced
-from .soil import AbstractSoil, SandParams
+from .._util import is_traced
+from ..soil import AbstractSoil, SandParams
 
 __all__ = [
     "ShockState",
