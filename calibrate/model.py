@@ -31,7 +31,7 @@ import numpy as np
 
 from jaxpen import analytic
 from jaxpen.soil import SandParams
-from jaxpen.soil_model import AbstractSoil
+from jaxpen.soil import AbstractSoil
 
 from .data import Measurement, TestSet
 

@@ -58,54 +58,32 @@ class Outputs(eqx.Module):
 class SimConfig(eqx.Module):
     """Static configuration of a run (hashable; defaults fit the source paper's 20 mm rod).
 
+    Every field is structure: a change recompiles.  SI units; what each choice costs and why
+    the defaults are what they are: ``docs/design.md`` and ``benchmarks/README.md``.
+
     Attributes:
-        nose: the body's nose (its ``radius`` R sets the grid spacing).
-        drive: how the body moves (:class:`~jaxpen.ConstantVelocity`, :class:`~jaxpen.FreeFlight`).
-        cells_per_radius: grid cells across R; spacing ``h = R / cells_per_radius``.
-        container_radius: radius of the sand container (slip side wall), m.  Default 4R.
-        soil_depth: depth of sand below the free surface ``z = 0`` (slip bottom), m.  Default
-            12R: the shock's reflection from the bottom does not reach the body within 150 µs.
-        headroom: empty space above the surface for the body and the ejecta, m.
-        duration: simulated time, s.
-        output_interval: time between outputs, s; each force sample is the mean over it.
-        particles_per_cell: material points per cell along each axis (2 → 2×2).
-        dt: fixed time step, s, or ``None`` for the CFL rule (rounded down so that a whole
-            number of steps fits an output interval).
-        max_velocity: largest body speed that the static CFL estimate covers, m/s.
-        wave_speed: fastest soil wave the CFL step is sized for, m/s; ``None`` (default): that
-            of the paper's sand behind a piston shock at ``max_velocity``
-            (:func:`jaxpen.analytic.max_wave_speed`).  Give it for stiffer soils, e.g.
-            ``analytic.max_wave_speed(max_velocity, params)``.
-        cfl: safety factor on the CFL step ``h / (c_max + max_velocity)``.
-        soil_time_step: ``False`` (default): the step is sized for ``wave_speed`` (a static
-            number).  ``True``: the run steps at ``cfl`` of the CFL limit of its own soil
-            constants, ``cfl · h / (c + max_velocity)`` with ``c`` their
-            :func:`jaxpen.analytic.wave_speed` (traced), so that its forces are continuous and
-            differentiable in the constants through the step too (a calibration's model); the
-            static step sized for ``wave_speed``, which must bound ``c`` from above (checked
-            before a concrete run), then only sets the number of steps, and the run covers
-            ``n_out`` output intervals of ``steps_per_output`` of its own steps: at least
-            ``duration``, as much longer as ``wave_speed`` exceeds ``c``.  Needs ``dt`` None.
+        nose, drive: the body's nose (its radius R sets ``h = R / cells_per_radius``) and how
+            it moves (:class:`~jaxpen.ConstantVelocity`, :class:`~jaxpen.FreeFlight`).
+        cells_per_radius: grid cells across R.
+        container_radius, soil_depth, headroom: the sand's radius (slip side wall) and depth
+            (slip bottom) and the empty space above it, m (defaults 4R, 12R, 2R).
+        duration, output_interval: simulated time and the time between force samples (each
+            the mean over its interval), s.
+        particles_per_cell: material points per cell along each axis.
+        dt, cfl, max_velocity, wave_speed: a fixed time step, s, or ``None`` for ``cfl`` of
+            the CFL limit ``h / (wave_speed + max_velocity)`` (m/s; ``wave_speed`` ``None``:
+            the paper's sand's behind a piston shock at ``max_velocity``).
+        soil_time_step: step at ``cfl`` of the run's own soil's limit (traced, so forces are
+            differentiable through the step); ``wave_speed`` must then bound that soil's.
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
-            ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (added to ``p`` in the
-            stress, never to the history ``rho_max``).  Defaults (0.5, 2.0): the wide flat
-            piston at 276 m/s then plateaus 4.5% (h = 1 mm) and 3.9% (h = 0.5 mm) below the
-            exact 575.9 MPa; with (0.3, 1.5) 5.5%, with (0.1, 1.0) 7% (overshoots latched in
-            ``rho_max`` and released along the steep unloading line).
-        contact: the body–soil contact treatment, an :class:`~jaxpen.AbstractContact`
-            (default :class:`~jaxpen.ParticlePenalty`: penalty forces on the particles that
-            overlap the body; :class:`~jaxpen.NodeBandContact` is the earlier node contact).
-        volumetric: ``"cell"`` (default): the volumetric strain rate that updates the density
-            is the volume-weighted mean over the particles of each grid cell (mean dilatation,
-            against volumetric locking of the nearly incompressible plastic flow: the
-            unloading bulk modulus is ~100 × G); ``"particle"``: each particle's own.
-        mass_floor: a node lighter than ``mass_floor · h³`` (kg/rad with h in m) is empty and
-            takes no velocity; the default 1e-9 is ~1e-12 of a full node's mass.
-        transfer: the particle–grid velocity transfer, an :class:`~jaxpen.AbstractTransfer`
-            (default :class:`~jaxpen.APIC`; :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
-        dtype: ``"float64"`` (default, needs ``jax_enable_x64``) or ``"float32"``.
-        outputs: what a run records besides its force history (:class:`Outputs`: the
-            contact-pressure profile, particle snapshots); default none.
+            ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only.
+        contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
+        transfer: an :class:`~jaxpen.AbstractTransfer` (default :class:`~jaxpen.APIC`;
+            :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
+        volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
+        mass_floor: nodes lighter than ``mass_floor · h³`` kg/rad are empty.
+        dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.
+        outputs: what a run records besides its force (:class:`Outputs`).
     """
 
     nose: AbstractNose = eqx.field(static=True, default=FlatNose(0.01))
