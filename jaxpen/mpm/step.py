@@ -115,16 +115,25 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
 
     kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
 
+    # Loop invariants of the round trip: the kernels that read a nodal field at the particles
+    # (its value, and for an affine transfer its affine moments) and the weights that scatter
+    # the particle velocity field back.
+    if transfer.affine:
+        read = jnp.stack([w, kinv * w * dxr, kinv * w * dxz], axis=-1)  # (N, 3, 3, 3)
+        back_r, back_z = m * dxr, m * dxz
+    else:
+        read = w[..., None]
+
     def round_trip(v_nodal):
         # S+S v: the nodal field read at the particles (with its affine part for an affine
         # transfer), scattered back mass-weighted.
         at_nodes = g2p(lay, base, v_nodal.reshape(lay.rows, lay.cols, 2), r_signs)
-        v_p = jnp.einsum("nab,nabk->nk", w, at_nodes)[:, None, None, :]
+        moments = jnp.sum(read[..., :, None] * at_nodes[..., None, :], axis=(1, 2))  # (N, ·, 2)
+        values = m[..., None] * moments[:, None, None, 0, :]
         if transfer.affine:
-            c_r = kinv * jnp.einsum("nab,nabk->nk", w * dxr, at_nodes)  # (N, 2): dv_k/dr
-            c_z = kinv * jnp.einsum("nab,nabk->nk", w * dxz, at_nodes)  # (N, 2): dv_k/dz
-            v_p = v_p + c_r[:, None, None, :] * dxr[..., None] + c_z[:, None, None, :] * dxz[..., None]
-        back = p2g(lay, base, m[..., None] * v_p, r_signs)
+            values = (values + back_r[..., None] * moments[:, None, None, 1, :]
+                      + back_z[..., None] * moments[:, None, None, 2, :])
+        back = p2g(lay, base, values, r_signs)
         return jnp.where(fixed, 0.0, back.reshape(n_nodes, 2) * inv_m[:, None])
 
     lumped = jnp.where(fixed, 0.0, grid[:, 1:3] * inv_m[:, None])
