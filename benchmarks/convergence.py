@@ -19,7 +19,7 @@ early history (first 10 µs).
 prints the change of each force.  ``--cfls`` measures each force against the time step at each
 of ``--resolutions`` (step independence).  ``--transfer`` picks the particle-grid transfer
 (``apic``, ``pic``, ``flip:0.95``, ``fmpm:K``, ``afmpm:K`` for ``FMPM(K, affine=True)``); ``--dtype float32`` runs at the calibration's
-precision.
+precision.  ``--piston-history`` prints the wide piston's face stress against time.
 
     .venv/bin/python benchmarks/convergence.py                           # default contact
     .venv/bin/python benchmarks/convergence.py --contact band            # the node-band contact
@@ -168,6 +168,29 @@ SERIES = [("flat_qs", "flat 276 m/s, quasi-steady (kN)"),
           ("cone_cx", "cone 2β = 60°, 225 m/s, k = 0.3, quasi-steady Cx")]
 
 
+def piston_history(args):
+    """The wide piston's face stress against time (5-sample running means), 40 µs."""
+    sigma = float(analytic.piston_shock(276.0, PARAMS).stress)
+    S = np.pi * R**2
+    times = (10, 15, 20, 25, 30, 35)
+    print(f"\nwide piston, 276 m/s, {args.transfer!r}: face stress against exact σ (%), "
+          "5 µs running means")
+    print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
+    out = {}
+    for c in args.resolutions:
+        *_, piston = _cases(c, {"contact": CONTACTS[args.contact], "transfer": args.transfer})
+        piston = dataclasses.replace(piston, duration=40e-6)
+        res, *_ = _run(piston, 276.0)
+        _check(res, "piston", c)
+        err = 100 * (np.asarray(res.force) / S / sigma - 1)
+        mean = np.convolve(err, np.ones(5) / 5, mode="same")
+        t = np.asarray(res.t) * 1e6
+        row = [float(mean[np.searchsorted(t, x)]) for x in times]
+        out[str(c)] = row
+        print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |", flush=True)
+    return out
+
+
 def step_study(args):
     """Each force against the time step (cfl) at each resolution."""
     keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
@@ -306,6 +329,8 @@ def main():
     ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
                     help="step study: these cfl values at each resolution")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--piston-history", action="store_true",
+                    help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
     ap.add_argument("--table", metavar="JSON", help="re-print the table of an earlier --json run")
     args = ap.parse_args()
@@ -319,7 +344,9 @@ def main():
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     DTYPE[0] = args.dtype
     print(f"transfer {args.transfer!r}, {args.dtype}", flush=True)
-    if args.budget:
+    if args.piston_history:
+        out = piston_history(args)
+    elif args.budget:
         out = budget(args)
     elif args.cfls:
         out = step_study(args)

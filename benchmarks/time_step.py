@@ -8,6 +8,8 @@ The study of ``benchmarks/README.md`` ("The time step"), in four parts:
   viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no strength or shear
   modulus, no hysteresis).  What grows
   with the number of steps is the particle–grid transfer's smoothing.
+* ``transfers``: the same case at cfl 0.5 and 0.1 with each particle-grid transfer
+  (``SimConfig(transfer=...)``): which of them removes the dependence on the step.
 * ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).
 * ``cfl``: the largest CFL number a flat nose at 400 m/s reaches, as a multiple of the step's
   ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
@@ -148,7 +150,26 @@ def part_early():
               f"first 1 µs {f[t <= 1e-6].mean():.2f}", flush=True)
 
 
-PARTS = {"parts": part_parts, "long": part_long, "cfl": part_cfl, "early": part_early}
+def part_transfers():
+    print("\nflat nose, 200 m/s, 4 cells/R: peak / quasi-steady force (kN) at cfl 0.5 and 0.1, "
+          "for each particle-grid transfer (the static step, the run's largest CFL number)")
+    transfers = [("APIC", jaxpen.APIC()), ("pure PIC", jaxpen.PICFLIP(0.0)),
+                 ("PIC/FLIP 0.95", jaxpen.PICFLIP(0.95))]
+    transfers += [(f"FMPM({k})", jaxpen.FMPM(k)) for k in (3, 8, 16, 32)]
+    transfers += [(f"FMPM({k}, affine)", jaxpen.FMPM(k, affine=True)) for k in (4, 8)]
+    print("| transfer | cfl 0.5 | cfl 0.1 | change |\n|---|---|---|---|")
+    for label, transfer in transfers:
+        rows = []
+        for cfl in (0.5, 0.1):
+            cfg, width = _model_config(4, "flat", 200.0, transfer=transfer, cfl=cfl,
+                                       soil_time_step=False)
+            rows.append(_forces(cfg, PAPER, 200.0, width))
+        (p1, q1, _), (p2, q2, _) = rows
+        print(f"| {label} | {p1:.1f} / {q1:.1f} | {p2:.1f} / {q2:.1f} | "
+              f"{(p2 / p1 - 1) * 100:+.1f} / {(q2 / q1 - 1) * 100:+.1f} % |", flush=True)
+
+
+PARTS = {"transfers": part_transfers, "parts": part_parts, "long": part_long, "cfl": part_cfl, "early": part_early}
 
 
 def main(argv=None):

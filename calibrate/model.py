@@ -274,7 +274,8 @@ class MPMModel(Model):
         cfl: the step as a fraction of the CFL limit, in (0, 1] (default 0.5).
         flat_edge_fillet: the flat edge's radius in grid cells, in [0, resolution) (0: sharp).
         config_overrides: further ``SimConfig`` fields, e.g. ``dtype="float32"`` (1.5 x faster,
-            predictions within 4e-4; the fit stays float64).
+            predictions within 4e-4; the fit stays float64), or ``transfer=jaxpen.FMPM(...)``:
+            the model runs APIC, the transfer the bundled twin data were made with.
 
     Raises:
         ValueError: an argument outside its range.
@@ -314,7 +315,7 @@ class MPMModel(Model):
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
                 "cfl": self.cfl, "time_step": "the trial soil's (soil_time_step)",
-                "flat_edge_fillet_cells": self.flat_edge_fillet,
+                "flat_edge_fillet_cells": self.flat_edge_fillet, "transfer": "APIC()",
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
@@ -413,7 +414,9 @@ class MPMModel(Model):
         kw = dict(nose=nose, drive=jaxpen.ConstantVelocity(), cells_per_radius=self.resolution,
                   duration=duration, max_velocity=v_max, wave_speed=wave_speed, cfl=self.cfl,
                   soil_time_step=wave_speed is not None,
-                  soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h))
+                  soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h),
+                  # the transfer the bundled twin data were made with (see the class docstring)
+                  transfer=jaxpen.APIC())
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
         if "output_interval" in self.config_overrides or config.dt is not None:
