@@ -126,6 +126,10 @@ class FMPM(AbstractTransfer):
     ``S⁺S`` also lies between 0 and the identity, so the same series applies: ``order=1`` is
     then APIC, and affine fields are kept exactly at every order.
 
+    Less dissipation has a price: a few splash particles may stretch to a few kg/m³ and the
+    soil at the axis build up pressure late in a fine run (``benchmarks/README.md``,
+    "Particle–grid transfers"), which is why APIC stays the default.
+
     Attributes:
         order: ``k >= 1``, the number of series terms; ``k - 1`` extra round trips per step.
             ``order=1`` is PIC (APIC with ``affine``).
