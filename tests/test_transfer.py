@@ -175,4 +175,19 @@ def test_gradient_through_fmpm_matches_central_differences():
     exact = float(jax.jit(jax.grad(mean_force))(G0))
     fd = float(central_difference(jax.jit(mean_force), G0, rel_step=1e-4))
     assert np.isfinite(exact) and abs(exact / fd - 1) < 1e-4, (exact, fd)
+    # forward mode agrees with reverse mode
+    _, tangent = jax.jvp(mean_force, (G0,), (1.0,))
+    assert abs(float(tangent) / exact - 1) < 1e-8
+
+
+def test_fmpm_runs_vmap_over_velocity_like_a_loop():
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.01,
+                           soil_depth=0.02, headroom=0.005, duration=3e-6,
+                           transfer=jaxpen.FMPM(3, affine=True))
+    params = jaxpen.SandParams()
+    velocities = np.array([180.0, 240.0])
+    batched = jax.vmap(lambda v: jaxpen.simulate(cfg, params, v).force)(jnp.asarray(velocities))
+    for k, v in enumerate(velocities):
+        np.testing.assert_allclose(batched[k], jaxpen.simulate(cfg, params, float(v)).force,
+                                   rtol=1e-10, atol=1e-6)
 
