@@ -39,6 +39,14 @@ def _cell_mean(value, volume, x, lay):
     return num[cell] / den[cell]
 
 
+def _stencil_velocity(v, C, dxr, dxz):
+    """A particle's affine velocity field ``v + C (x_node - x_p)`` at its 3 x 3 stencil nodes,
+    m/s, (N, 3, 3, 2), from ``v`` (N, 2), ``C[i, j] = dv_i/dx_j`` (N, 2, 2) and the node offsets
+    ``dxr`` (N, 3, 1), ``dxz`` (N, 1, 3): what APIC scatters as momentum per unit mass."""
+    return (v[:, None, None, :] + C[:, None, None, :, 0] * dxr[..., None]
+            + C[:, None, None, :, 1] * dxz[..., None])
+
+
 def _grid_constants(config: SimConfig, dtype):
     lay = layout(config)
     i = np.arange(lay.rows)[:, None]
@@ -88,14 +96,13 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         f_r = f_r + loads.force[:, 0, None, None] * w
         f_z = f_z + loads.force[:, 1, None, None] * w
     m = P.mass[:, None, None] * w
-    vr_p, vz_p = P.v[:, 0, None, None], P.v[:, 1, None, None]
     transfer = config.transfer
     dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
     if transfer.affine:
-        C = P.C
-        vr_p = vr_p + C[:, 0, 0, None, None] * dxr + C[:, 0, 1, None, None] * dxz
-        vz_p = vz_p + C[:, 1, 0, None, None] * dxr + C[:, 1, 1, None, None] * dxz
-    channels = [m, m * vr_p, m * vz_p, f_r, f_z]
+        v_nodes = _stencil_velocity(P.v, P.C, dxr, dxz)
+    else:
+        v_nodes = P.v[:, None, None, :]
+    channels = [m, m * v_nodes[..., 0], m * v_nodes[..., 1], f_r, f_z]
     r_sign = [1.0, -1.0, 1.0, -1.0, 1.0]
     if touching is not None:
         channels.append(m * touching[:, None, None])
@@ -115,25 +122,24 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
 
     kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
 
-    # Loop invariants of the round trip: the kernels that read a nodal field at the particles
-    # (its value, and for an affine transfer its affine moments) and the weights that scatter
-    # the particle velocity field back.
+    # The round trip's kernels (a loop invariant): the nodal field's value at the particles and,
+    # for an affine transfer, its gradient as APIC reads it.
     if transfer.affine:
         read = jnp.stack([w, kinv * w * dxr, kinv * w * dxz], axis=-1)  # (N, 3, 3, 3)
-        back_r, back_z = m * dxr, m * dxz
     else:
         read = w[..., None]
 
     def round_trip(v_nodal):
         # S+S v: the nodal field read at the particles (with its affine part for an affine
-        # transfer), scattered back mass-weighted.
+        # transfer), scattered back mass-weighted, as the step's own transfer does.
         at_nodes = g2p(lay, base, v_nodal.reshape(lay.rows, lay.cols, 2), r_signs)
         moments = jnp.sum(read[..., :, None] * at_nodes[..., None, :], axis=(1, 2))  # (N, ·, 2)
-        values = m[..., None] * moments[:, None, None, 0, :]
         if transfer.affine:
-            values = (values + back_r[..., None] * moments[:, None, None, 1, :]
-                      + back_z[..., None] * moments[:, None, None, 2, :])
-        back = p2g(lay, base, values, r_signs)
+            gradient = jnp.stack([moments[:, 1], moments[:, 2]], axis=-1)  # dv_i/dx_j
+            v_p = _stencil_velocity(moments[:, 0], gradient, dxr, dxz)
+        else:
+            v_p = moments[:, None, None, 0]
+        back = p2g(lay, base, m[..., None] * v_p, r_signs)
         return jnp.where(fixed, 0.0, back.reshape(n_nodes, 2) * inv_m[:, None])
 
     lumped = jnp.where(fixed, 0.0, grid[:, 1:3] * inv_m[:, None])
