@@ -90,13 +90,14 @@ def parse_transfer(text):
         f"unknown transfer {text!r}: apic, pic, flip:F, fmpm:K or afmpm:K (affine FMPM)")
 
 
-DTYPE = ["float64"]
+def _options(args):
+    """The configuration fields every series of a run shares: contact, transfer, precision."""
+    return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype}
 
 
 def _run(cfg, velocity, friction=0.0):
     """Compile, then run once; returns (Result, compile s, run wall s, run CPU s)."""
-    dtype = np.dtype(DTYPE[0])
-    cfg = dataclasses.replace(cfg, dtype=DTYPE[0])
+    dtype = np.dtype(cfg.dtype)
     args = (cfg, jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, dtype), PARAMS),
             jax.numpy.asarray(velocity, dtype), jax.numpy.asarray(friction, dtype),
             jax.numpy.zeros((), jax.numpy.int32))  # the progress meter's ticket (none)
@@ -178,7 +179,7 @@ def piston_history(args):
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
     out = {}
     for c in args.resolutions:
-        *_, piston = _cases(c, {"contact": CONTACTS[args.contact], "transfer": args.transfer})
+        *_, piston = _cases(c, _options(args))
         piston = dataclasses.replace(piston, duration=40e-6)
         res, *_ = _run(piston, 276.0)
         _check(res, "piston", c)
@@ -198,8 +199,7 @@ def step_study(args):
     for c in args.resolutions:
         rows = {}
         for cfl in args.cfls:
-            rows[cfl], cost = measure(c, {"contact": CONTACTS[args.contact],
-                                          "transfer": args.transfer, "cfl": cfl})
+            rows[cfl], cost = measure(c, {**_options(args), "cfl": cfl})
             cpu = sum(v[2] for v in cost.values())
             print(f"{c} cells/R cfl {cfl:g}: " + ", ".join(f"{k} {rows[cfl][k]:.4g}" for k in keys)
                   + f"  (run CPU {cpu:.1f} s)", flush=True)
@@ -215,7 +215,7 @@ def step_study(args):
 
 
 def convergence(args):
-    overrides = {"contact": CONTACTS[args.contact], "transfer": args.transfer}
+    overrides = _options(args)
     rows = {}
     costs = {}
     for c in args.resolutions:
@@ -289,13 +289,13 @@ def budget(args):
     result = {}
     keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
     for c in args.resolutions:
-        base, _ = measure(c, {"contact": base_contact, "transfer": args.transfer})
+        base, _ = measure(c, _options(args))
         result[(c, "baseline")] = base
         print(f"{c} cells/R baseline: " + ", ".join(f"{k} {base[k]:.4g}" for k in keys), flush=True)
         for name, ov in BUDGET.items():
             if ov.get("contact") == base_contact:
                 continue
-            vals, _ = measure(c, {"contact": base_contact, "transfer": args.transfer, **ov})
+            vals, _ = measure(c, {**_options(args), **ov})
             result[(c, name)] = vals
             print(f"{c} cells/R {name}: " + ", ".join(
                 f"{k} {(vals[k] / base[k] - 1) * 100 if k != 'piston' else vals[k] - base[k]:+.1f}"
@@ -342,7 +342,6 @@ def main():
         return
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
-    DTYPE[0] = args.dtype
     print(f"transfer {args.transfer!r}, {args.dtype}", flush=True)
     if args.piston_history:
         out = piston_history(args)
