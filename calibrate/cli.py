@@ -246,7 +246,7 @@ def main(argv=None) -> int:
     from .fit import fit
     from .state import StateMismatch
     from .model import MODELS, make_model
-    from .console import brief
+    from .console import brief, report_line
     from .report import discretisation_notes, summary_table, write_report
 
     problems = _option_problems(args)
@@ -349,8 +349,7 @@ def main(argv=None) -> int:
     print()
     print(summary_table(result, start=chain_start,
                         discretisation=staged.discretisation if staged else None))
-    print(f"report: {os.path.join(args.out, 'summary.md')} (with result.json"
-          + ("" if args.no_plots else " and the fit_*.png plots") + ")")
+    print(report_line(args.out, not args.no_plots))
     return 0
 
 

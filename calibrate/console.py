@@ -7,9 +7,11 @@ hundred characters: printed once per iteration it buries the progress and the re
 
 from __future__ import annotations
 
+import os
 import re
 
-__all__ = ["short_reason", "brief", "refusal_line", "trial_events", "event_lines"]
+__all__ = ["short_reason", "brief", "refusal_line", "report_line", "trial_events",
+           "event_lines"]
 
 #: the longest reason printed on the console, characters
 REASON_LIMIT = 60
@@ -34,6 +36,12 @@ def refusal_line(count: int, reason: str) -> str:
     ``"3 trial steps refused: the loading curve is not monotone; more damping"``."""
     steps = "step" if count == 1 else "steps"
     return f"{count} trial {steps} refused: {short_reason(reason)}; more damping"
+
+
+def report_line(out: str, plots: bool = True) -> str:
+    """The console's last line: where a fit's report is (``summary.md`` in ``out``)."""
+    return (f"report: {os.path.join(out, 'summary.md')} (with result.json"
+            + (" and the fit_*.png plots" if plots else "") + ")")
 
 
 def trial_events(history) -> list[dict]:

@@ -33,7 +33,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from calibrate.console import brief  # noqa: E402
+from calibrate.console import brief, report_line  # noqa: E402
 
 from jaxpen import SandParams, soil  # noqa: E402
 
@@ -152,13 +152,8 @@ def mpm_demo(a) -> int:
           "comb.: stat. and discr. err in quadrature")
     print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "
           "uncertainty of the truth")
-    _print_report_location(a.out, not a.no_plots)
+    print(report_line(a.out, not a.no_plots))
     return 0
-
-
-def _print_report_location(out, plots=True) -> None:
-    print(f"report: {os.path.join(out, 'summary.md')} (with result.json"
-          + (" and the fit_*.png plots" if plots else "") + ")")
 
 
 def main(argv=None) -> int:
@@ -251,11 +246,11 @@ def surrogate_demo(a) -> int:
             print("still not determined: " + "; ".join(d["direction"] for d in r2.undetermined))
         print(f"demo total: {time.perf_counter() - t0:.0f} s (model '{a.model}')\n")
         print(summary_table(r2, start={k: start[k] for k in keep}, true=true))
-        _print_report_location(os.path.join(a.out, "stage2"))
+        print(report_line(os.path.join(a.out, "stage2")))
     else:
         print(f"demo total: {time.perf_counter() - t0:.0f} s (model '{a.model}')\n")
         print(summary_table(result, start=start, true=true))
-        _print_report_location(a.out, not a.no_plots)
+        print(report_line(a.out, not a.no_plots))
     return 0
 
 
