@@ -326,8 +326,9 @@ def test_traced_wave_speed_is_the_bound_and_its_gradient_the_implicit_one(veloci
 
     grad = np.asarray(jax.jit(jax.grad(c))(x0))
     assert np.all(np.isfinite(grad))
+    c_jit = jax.jit(c)  # one compilation serves every difference (op by op each costs 0.15 s)
     for i, name in enumerate(names + ["velocity"]):
-        fd = central_difference(lambda v: c(x0.at[i].set(v)), float(x0[i]), rel_step=1e-4)
+        fd = central_difference(lambda v: c_jit(x0.at[i].set(v)), float(x0[i]), rel_step=1e-4)
         # (atol: a millionth of the speed's own scale c / x, for the zero derivatives)
         np.testing.assert_allclose(grad[i], fd, rtol=2e-3, err_msg=name,
                                    atol=1e-6 * 3e3 / abs(float(x0[i])))

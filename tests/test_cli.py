@@ -53,14 +53,24 @@ def test_sweep_writes_csv(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [
-    ["simulate", "--velocity", "-5"],
     ["simulate", "--nose", "sphere"],
     ["sweep", "--velocities", "100,abc"],
     ["simulate", "--velocity", "276", "--cells-per-radius", "0"],
 ])
-def test_bad_input_one_line_exit_2(argv):
-    proc = subprocess.run([sys.executable, "-m", "jaxpen.cli", *argv], capture_output=True,
-                          text=True, timeout=120)
+def test_bad_input_one_line_exit_2(argv, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as exit_:  # the parser's own refusals
+        code = exit_.code
+    assert code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "error" in lines[0], lines
+
+
+def test_bad_input_from_the_command_line_exits_2_with_one_line():
+    # the entry point as a process: nothing but the one line reaches stderr
+    proc = subprocess.run([sys.executable, "-m", "jaxpen.cli", "simulate", "--velocity", "-5"],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "error" in lines[0], proc.stderr

@@ -172,14 +172,11 @@ def test_float32_runs_stay_float32_and_agree_with_float64():
 
 def test_wave_speed_bound_is_the_same_without_x64():
     # float32 JAX used to round the bound's 1 - 1e-9 to 1 and halve it (1836 against 3653 m/s)
-    import subprocess
-    import sys
-    code = ("import jaxpen; from jaxpen import analytic; "
-            "print(repr(analytic.max_wave_speed(300.0)))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, env={**os.environ, "JAX_ENABLE_X64": "0"}, check=True)
     from jaxpen import analytic
-    assert float(out.stdout.strip()) == pytest.approx(analytic.max_wave_speed(300.0), rel=1e-5)
+    with jax.enable_x64(False):
+        single = analytic.max_wave_speed(300.0, jaxpen.SandParams())
+        assert jnp.asarray(1.0).dtype == jnp.float32  # really without x64
+    assert single == pytest.approx(analytic.max_wave_speed(300.0), rel=1e-5)
 
 
 def test_soil_time_step_follows_the_constants_and_differentiates_through_them():

@@ -305,14 +305,20 @@ def max_wave_speed(max_velocity: float, params: AbstractSoil | None = None) -> f
     params = SandParams() if params is None else params
     with jax.ensure_compile_time_eval():
         v = float(max_velocity)
-        rho0 = float(params.rho0)
-        top = float(params.density_limit()) * (1.0 - 1e-6)
-        p_top = float(np.asarray(params.loading_curve(jnp.asarray(top))[0]))
-        if p_top * (1.0 / rho0 - 1.0 / top) - v * v <= 0:
+        top, p_top, c = (float(x) for x in _bound_and_top_state(v, params))
+        if p_top * (1.0 / float(params.rho0) - 1.0 / top) - v * v <= 0:
             raise ValueError(f"no shock state below the density limit of "
                              f"{type(params).__name__} for {v:g} m/s: "
                              f"{params.density_limit_hint()}")
-        return float(wave_speed(v, params))
+        return c
+
+
+@jax.jit
+def _bound_and_top_state(max_velocity, params):
+    # compiled once per soil model: every run's checks ask for the bound, which op by op
+    # costs ~0.15 s of dispatch (three 1001-point searches)
+    top = params.density_limit() * (1.0 - 1e-6)
+    return top, params.loading_curve(top)[0], wave_speed(max_velocity, params)
 
 
 def wave_speed(max_velocity: ArrayLike, params: AbstractSoil) -> Array:
