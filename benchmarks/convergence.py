@@ -20,12 +20,15 @@ prints the change of each force.  ``--cfls`` measures each force against the tim
 of ``--resolutions`` (step independence).  ``--transfer`` picks the particle-grid transfer
 (``apic``, ``pic``, ``flip:0.95``, ``fmpm:K``, ``afmpm:K`` for ``FMPM(K, affine=True)``); ``--dtype float32`` runs at the calibration's
 precision.  ``--piston-history`` prints the wide piston's face stress against time.
+``--fillets`` sets the flat edge's rounding from this verification case: the calibration
+model's pair of resolutions extrapolated to a finer one, against the sharp edge there.
 
     .venv/bin/python benchmarks/convergence.py                           # default contact
     .venv/bin/python benchmarks/convergence.py --contact band            # the node-band contact
     .venv/bin/python benchmarks/convergence.py --budget --resolutions 6,12
     .venv/bin/python benchmarks/convergence.py --json out.json           # machine-readable
     .venv/bin/python benchmarks/convergence.py --transfer fmpm:16 --cfls 0.5,0.25,0.1 --resolutions 6
+    .venv/bin/python benchmarks/convergence.py --fillets 0,0.25,0.5,0.75,1 --resolutions 4,7,16
 """
 
 from __future__ import annotations
@@ -214,6 +217,46 @@ def step_study(args):
     return out
 
 
+def fillet_study(args):
+    """The flat edge rounded by ``f`` cells (``calibrate.MPMModel(flat_edge_fillet=f)``): the
+    flat nose at 276 m/s at the first two of ``--resolutions``, extrapolated at ``--order`` to
+    the last, against the sharp edge run at the last (the resolution the calibration's
+    extrapolation targets)."""
+    *pair, target = args.resolutions
+    if len(pair) != 2:
+        raise SystemExit("--fillets needs three --resolutions: the pair and the target")
+    c0, c1 = pair
+    p = args.order
+    weight = (c1 ** -p - target ** -p) / (c0 ** -p - c1 ** -p)  # as calibrate.ExtrapolatedModel
+    keys = ("flat_peak", "flat_qs")
+    ref, _ = measure(target, {**_options(args), "corner_fillet": 0.0}, which=("flat",))
+    print(f"sharp edge at {target} cells/R: peak {ref['flat_peak']:.1f} kN, "
+          f"quasi-steady {ref['flat_qs']:.1f} kN", flush=True)
+    out = {"reference": ref, "rows": {}}
+    for f in args.fillets:
+        vals = [measure(c, {**_options(args), "corner_fillet": f}, which=("flat",))[0]
+                for c in pair]
+        ext = {k: vals[1][k] + weight * (vals[1][k] - vals[0][k]) for k in keys}
+        err = {k: 100.0 * (ext[k] / ref[k] - 1.0) for k in keys}
+        out["rows"][str(f)] = dict(values=vals, extrapolated=ext, error=err)
+        print(f"fillet {f:g} cells: " + ", ".join(
+            f"{k} {vals[0][k]:.1f} / {vals[1][k]:.1f} -> {ext[k]:.1f} ({err[k]:+.1f}%)"
+            for k in keys), flush=True)
+    print(f"\nflat 276 m/s, edge rounded by f cells: {c0} and {c1} cells/R extrapolated at order "
+          f"{p:g} to {target}, error against the sharp edge at {target} (kN)")
+    print(f"| f (cells) | peak {c0} / {c1} | extrapolated | quasi-steady {c0} / {c1} | "
+          "extrapolated | largest error |\n|---|---|---|---|---|---|")
+    for f, row in out["rows"].items():
+        v, e, x = row["values"], row["error"], row["extrapolated"]
+        print(f"| {f} | {v[0]['flat_peak']:.1f} / {v[1]['flat_peak']:.1f} | {x['flat_peak']:.1f} "
+              f"({e['flat_peak']:+.1f}%) | {v[0]['flat_qs']:.1f} / {v[1]['flat_qs']:.1f} | "
+              f"{x['flat_qs']:.1f} ({e['flat_qs']:+.1f}%) | {max(map(abs, e.values())):.1f}% |")
+    best = min(out["rows"], key=lambda f: max(map(abs, out["rows"][f]["error"].values())))
+    print(f"smallest largest error: f = {best} cells")
+    out["best"] = float(best)
+    return out
+
+
 def convergence(args):
     overrides = _options(args)
     rows = {}
@@ -329,6 +372,11 @@ def main():
     ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
                     help="step study: these cfl values at each resolution")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--fillets", type=lambda s: [float(x) for x in s.split(",")],
+                    help="flat-edge study: these fillets (cells) at a pair of --resolutions, "
+                         "extrapolated to the third")
+    ap.add_argument("--order", type=float, default=2.0,
+                    help="the order the --fillets study extrapolates at (default 2, the demo's)")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
@@ -349,6 +397,8 @@ def main():
         out = budget(args)
     elif args.cfls:
         out = step_study(args)
+    elif args.fillets:
+        out = fillet_study(args)
     else:
         out = convergence(args)
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")

@@ -259,9 +259,11 @@ class MPMModel(Model):
     inside the run (``SimConfig(soil_time_step=True)``), so the predictions are continuous and
     differentiable in the constants; only the number of steps is static, sized for a ladder of
     wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  A flat nose's
-    edge is rounded by ``flat_edge_fillet`` cells, which vanishes with the cell; it lets the
-    coarse runs converge to the sharp nose's limit regularly.  Why each choice, with the
-    measurements: docs/calibration.md and benchmarks/README.md.
+    edge is rounded by ``flat_edge_fillet`` cells, which vanishes with the cell.  Both constants
+    come from verification runs, not from data: ``cfl`` 0.5 is the longest step that keeps the
+    flat nose's overshooting impact within the CFL limit (``benchmarks/time_step.py --parts
+    cfl``); the half-cell fillet takes the flat nose at 276 m/s from 4 and 7 cells/R closest to
+    the sharp edge at 16 (``benchmarks/convergence.py --fillets``).  See docs/calibration.md.
 
     Args:
         resolution: cells per nose radius.
