@@ -95,7 +95,8 @@ def parse_transfer(text):
 
 def _options(args):
     """The configuration fields every series of a run shares: contact, transfer, precision."""
-    return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype}
+    return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype,
+            "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut)}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -180,10 +181,11 @@ def piston_history(args):
     print(f"\nwide piston, 276 m/s, {args.transfer!r}: face stress against exact σ (%), "
           "5 µs running means")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
-    out = {}
+    out, volume = {}, {}
     for c in args.resolutions:
         *_, piston = _cases(c, _options(args))
-        piston = dataclasses.replace(piston, duration=40e-6)
+        piston = dataclasses.replace(piston, duration=40e-6, outputs=jaxpen.Outputs(
+            snapshot_times=tuple(1e-6 * x for x in times)))
         res, *_ = _run(piston, 276.0)
         _check(res, "piston", c)
         err = 100 * (np.asarray(res.force) / S / sigma - 1)
@@ -192,7 +194,17 @@ def piston_history(args):
         row = [float(mean[np.searchsorted(t, x)]) for x in times]
         out[str(c)] = row
         print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |", flush=True)
-    return out
+        # the particles' volume (sum of m / rho, per radian) against the container below the face
+        snap, depth = res.snapshots, np.asarray(res.depth)
+        volume[str(c)] = [
+            float(np.sum(np.asarray(snap.mass) / np.asarray(snap.density[k]))
+                  / (0.5 * R**2 * (piston.soil_depth - depth[np.argmin(np.abs(t - 1e6 * ts))]))
+                  - 1.0) * 100 for k, ts in enumerate(np.asarray(snap.t))]
+    print("\nthe particles' volume against the soil's geometric volume (%)")
+    print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
+    for c, row in volume.items():
+        print(f"| {c} | " + " | ".join(f"{v:+.3f}" for v in row) + " |")
+    return {"face_stress": out, "volume": volume}
 
 
 def step_study(args):
@@ -372,6 +384,8 @@ def main():
     ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
                     help="step study: these cfl values at each resolution")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--body-cut", type=float, metavar="RAMP",
+                    help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
     ap.add_argument("--fillets", type=lambda s: [float(x) for x in s.split(",")],
                     help="flat-edge study: these fillets (cells) at a pair of --resolutions, "
                          "extrapolated to the third")
@@ -390,7 +404,8 @@ def main():
         return
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
-    print(f"transfer {args.transfer!r}, {args.dtype}", flush=True)
+    print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}",
+          flush=True)
     if args.piston_history:
         out = piston_history(args)
     elif args.budget:

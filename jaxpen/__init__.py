@@ -12,7 +12,8 @@ The public API; everything else lives in private or topical modules:
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
   :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.mpm.contact`;
 * particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
-  :class:`PICFLIP`, :class:`FMPM`, :mod:`jaxpen.mpm.transfer_schemes`;
+  :class:`PICFLIP`, :class:`FMPM`, and :class:`BodyCut` (``SimConfig(body_cut=...)``),
+  :mod:`jaxpen.mpm.transfer_schemes`;
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; the verification references (:mod:`jaxpen.reference`):
   analytic relations and the exact shock :mod:`jaxpen.analytic`, the 1D column
@@ -34,7 +35,7 @@ from .drives import AbstractDrive, ConstantVelocity, FreeFlight
 from .mpm import contact, transfer_schemes as transfer
 from .mpm.contact import (AbstractContact, NodeBandContact, ParticleDetectedNodeContact,
                           ParticlePenalty)
-from .mpm.transfer_schemes import APIC, FMPM, PICFLIP, AbstractTransfer
+from .mpm.transfer_schemes import APIC, FMPM, PICFLIP, AbstractTransfer, BodyCut
 from .reference import analytic, column
 from .rod import MeasuringRod, RodProperties
 from .sharding import sharded_vmap
@@ -53,7 +54,7 @@ del _old, _module
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
     "SimConfig", "Outputs", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
-    "NodeBandContact", "AbstractTransfer", "APIC", "PICFLIP", "FMPM", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
+    "NodeBandContact", "AbstractTransfer", "APIC", "PICFLIP", "FMPM", "BodyCut", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
     "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",
 ]

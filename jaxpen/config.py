@@ -21,7 +21,7 @@ import numpy as np
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .mpm.contact import AbstractContact, ParticlePenalty
-from .mpm.transfer_schemes import APIC, AbstractTransfer
+from .mpm.transfer_schemes import APIC, AbstractTransfer, BodyCut
 from .rod import MeasuringRod
 
 __all__ = ["SimConfig", "Outputs"]
@@ -80,6 +80,8 @@ class SimConfig(eqx.Module):
         contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
         transfer: an :class:`~jaxpen.AbstractTransfer` (default :class:`~jaxpen.APIC`;
             :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
+        body_cut: ``None`` (default) or a :class:`~jaxpen.BodyCut`: no exchange between the
+            soil and the nodes inside the body.
         volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
         mass_floor: nodes lighter than ``mass_floor · h³`` kg/rad are empty.
         dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.
@@ -108,6 +110,7 @@ class SimConfig(eqx.Module):
     volumetric: str = eqx.field(static=True, default="cell")
     mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
     transfer: AbstractTransfer = eqx.field(static=True, default=APIC())
+    body_cut: BodyCut | None = eqx.field(static=True, default=None)
     dtype: str = eqx.field(static=True, default="float64")
     outputs: Outputs = eqx.field(static=True, default=Outputs())
 
@@ -328,6 +331,12 @@ def config_problems(config, velocity=None) -> list[str]:
                         f"FMPM(order=3)), got {config.transfer!r}")
     else:
         problems.extend(config.transfer.problems())
+    if config.body_cut is not None:
+        if not isinstance(config.body_cut, BodyCut):
+            problems.append(f"body_cut must be None or jaxpen.BodyCut(ramp=...), got "
+                            f"{config.body_cut!r}")
+        else:
+            problems.extend(config.body_cut.problems())
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
     if not isinstance(config.contact, AbstractContact):

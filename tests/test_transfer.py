@@ -191,3 +191,53 @@ def test_fmpm_runs_vmap_over_velocity_like_a_loop():
         np.testing.assert_allclose(batched[k], jaxpen.simulate(cfg, params, float(v)).force,
                                    rtol=1e-10, atol=1e-6)
 
+
+
+def test_body_cut_weights_sum_to_one_and_keep_momentum():
+    """``BodyCut``'s renormalised weights sum to one and their gradients to zero (the internal
+    forces still balance), and the offsets from the kept nodes' centre have zero weighted sum
+    (APIC's scatter adds no momentum), for random stencils and kept fractions."""
+    from jaxpen.mpm.step import _cut_at_body
+    rng = np.random.default_rng(0)
+    f = rng.uniform(0.5, 1.5, size=(50, 2))  # position within the base cell, in cells
+    quad = lambda u: np.stack([0.5 * (1.5 - u) ** 2, 0.75 - (u - 1) ** 2, 0.5 * (u - 0.5) ** 2], -1)  # noqa: E731
+    dquad = lambda u: np.stack([u - 1.5, -2 * (u - 1), u - 0.5], -1)  # noqa: E731
+    wr, wz, dwr, dwz = quad(f[:, 0]), quad(f[:, 1]), dquad(f[:, 0]), dquad(f[:, 1])
+    w, dNr, dNz = (jnp.asarray(a[:, :, None] * b[:, None, :])
+                   for a, b in ((wr, wz), (dwr, wz), (wr, dwz)))
+    keep = jnp.asarray(rng.uniform(0.0, 1.0, size=(50, 3, 3)) * (rng.uniform(size=(50, 3, 3)) > 0.3))
+    w2, dr2, dz2 = _cut_at_body(w, dNr, dNz, keep)
+    total = np.asarray(jnp.sum(w * keep, axis=(1, 2)))
+    cut = total > 1e-3
+    np.testing.assert_allclose(np.asarray(jnp.sum(w2, axis=(1, 2))), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(jnp.sum(dr2, axis=(1, 2))), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jnp.sum(dz2, axis=(1, 2))), 0.0, atol=1e-12)
+    assert np.all(np.asarray(w2)[cut] <= np.asarray(keep)[cut] * 1e12)  # cut nodes stay cut
+    assert np.any(np.abs(np.asarray(w2 - w)) > 1e-3)  # it did renormalise
+    dx = jnp.asarray(np.arange(3.0)[None, :, None] - f[:, :1, None])  # node - particle, cells
+    centred = dx - jnp.sum(w2 * dx, axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(np.asarray(jnp.sum(w2 * centred, axis=(1, 2))), 0.0, atol=1e-12)
+
+
+def test_body_cut_keeps_the_wide_piston_and_differentiates():
+    """With ``BodyCut`` the wide piston's face stress stays within 2 % of the exact shock's at
+    4 cells/R (APIC's affine offsets taken from the particle instead of the kept nodes' centre
+    lost three quarters of it), and forward mode agrees with central differences."""
+    R = 0.005
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=4,
+                           soil_depth=0.02, headroom=0.004, duration=12e-6,
+                           body_cut=jaxpen.BodyCut())
+    params = jaxpen.SandParams()
+    sigma = float(jaxpen.analytic.piston_shock(276.0, params).stress)
+
+    def face_stress(G):  # mean over t > 4 µs, Pa
+        res = jaxpen.simulate(cfg, params.replace(G=G), 276.0)
+        return jnp.mean(res.force[4:]) / (np.pi * R**2)
+
+    G0 = float(params.G)
+    value, tangent = jax.jit(lambda G: jax.jvp(face_stress, (G,), (1.0,)))(G0)
+    assert abs(float(value) / sigma - 1) < 0.02, float(value) / sigma
+    fd = float(central_difference(jax.jit(face_stress), G0, rel_step=1e-4))
+    assert np.isfinite(float(tangent)) and abs(float(tangent) / fd - 1) < 1e-3, (tangent, fd)
+    with pytest.raises(ValueError, match="ramp"):
+        jaxpen.simulate(dataclasses.replace(cfg, body_cut=jaxpen.BodyCut(0.0)), params, 276.0)

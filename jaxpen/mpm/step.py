@@ -47,6 +47,31 @@ def _stencil_velocity(v, C, dxr, dxz):
             + C[:, None, None, :, 1] * dxz[..., None])
 
 
+def _cut_at_body(w, dNr, dNz, keep):
+    """Weights (N, 3, 3) and their r and z derivatives (1/m) renormalised over the nodes each
+    particle keeps (``keep`` in [0, 1] per particle and node): they sum to one again, and the
+    gradients are those of the renormalised weights.  A particle that keeps almost nothing
+    (deep inside the body, where the contact is pushing it out) keeps its plain weights."""
+    sum_ = lambda a: jnp.sum(a, axis=(1, 2), keepdims=True)  # noqa: E731
+    total = sum_(w * keep)
+    ok = total > 1e-3
+    total = jnp.where(ok, total, 1.0)
+    w_cut = w * keep / total
+    dNr_cut = (dNr * keep - w_cut * sum_(dNr * keep)) / total
+    dNz_cut = (dNz * keep - w_cut * sum_(dNz * keep)) / total
+    return (jnp.where(ok, w_cut, w), jnp.where(ok, dNr_cut, dNr), jnp.where(ok, dNz_cut, dNz))
+
+
+def _affine_from_moments(first_r, first_z, inertia_inv):
+    """APIC's ``C[i, j] = Σ_n N_n v_i (x_n − x_p)_j (D⁻¹)`` from the first moments of the
+    nodal field (N, 2) each, with ``inertia_inv`` a scalar (uniform B-splines: 4/h²) or the
+    particles' own (N, 2, 2)."""
+    B = jnp.stack([first_r, first_z], axis=-1)  # B[:, i, j]
+    if jnp.ndim(inertia_inv) == 0:
+        return inertia_inv * B
+    return jnp.einsum("nij,njk->nik", B, inertia_inv)
+
+
 def _grid_constants(config: SimConfig, dtype):
     lay = layout(config)
     i = np.arange(lay.rows)[:, None]
@@ -86,6 +111,22 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     w = outer(st["wr"], st["wz"])
     dNr = outer(st["dwr"], st["wz"])
     dNz = outer(st["wr"], st["dwz"])
+    dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
+    kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
+    if config.body_cut is not None:
+        phi = config.nose.sdf(node_r, node_z - body.tip)
+        node_keep = config.body_cut.node_weight(phi, h).reshape(lay.rows, lay.cols, 1)
+        keep = g2p(lay, base, node_keep, jnp.ones((1,), dtype))[..., 0]
+        w, dNr, dNz = _cut_at_body(w, dNr, dNz, keep)
+        # offsets from the kept nodes' weighted centre (the particle itself for full
+        # B-spline stencils): APIC's affine scatter then adds no momentum of its own
+        dxr = dxr - jnp.sum(w * dxr, axis=(1, 2), keepdims=True)
+        dxz = dxz - jnp.sum(w * dxz, axis=(1, 2), keepdims=True)
+        # the particle's own inertia over the nodes it keeps (no longer h²/4 I)
+        D_rr, D_zz = jnp.sum(w * dxr**2, axis=(1, 2)), jnp.sum(w * dxz**2, axis=(1, 2))
+        D_rz = jnp.sum(w * dxr * dxz, axis=(1, 2))
+        det = D_rr * D_zz - D_rz**2
+        kinv = jnp.stack([jnp.stack([D_zz, -D_rz], -1), jnp.stack([-D_rz, D_rr], -1)], -1) / det[:, None, None]
     r_p = P.x[:, 0, None, None]
     vol = (P.mass / P.rho)[:, None, None]
     srr, szz, stt, srz = (P.s[:, k, None, None] for k in range(4))
@@ -97,7 +138,6 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         f_z = f_z + loads.force[:, 1, None, None] * w
     m = P.mass[:, None, None] * w
     transfer = config.transfer
-    dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
     if transfer.affine:
         v_nodes = _stencil_velocity(P.v, P.C, dxr, dxz)
     else:
@@ -120,12 +160,10 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     fixed = jnp.stack([fix_r, jnp.zeros_like(fix_z)], axis=-1)
     r_signs = jnp.asarray([-1.0, 1.0], dtype)
 
-    kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
-
     # The round trip's kernels (a loop invariant): the nodal field's value at the particles and,
-    # for an affine transfer, its gradient as APIC reads it.
+    # for an affine transfer, its first moments, from which APIC reads its gradient.
     if transfer.affine:
-        read = jnp.stack([w, kinv * w * dxr, kinv * w * dxz], axis=-1)  # (N, 3, 3, 3)
+        read = jnp.stack([w, w * dxr, w * dxz], axis=-1)  # (N, 3, 3, 3)
     else:
         read = w[..., None]
 
@@ -135,7 +173,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         at_nodes = g2p(lay, base, v_nodal.reshape(lay.rows, lay.cols, 2), r_signs)
         moments = jnp.sum(read[..., :, None] * at_nodes[..., None, :], axis=(1, 2))  # (N, ·, 2)
         if transfer.affine:
-            gradient = jnp.stack([moments[:, 1], moments[:, 2]], axis=-1)  # dv_i/dx_j
+            gradient = _affine_from_moments(moments[:, 1], moments[:, 2], kinv)  # dv_i/dx_j
             v_p = _stencil_velocity(moments[:, 0], gradient, dxr, dxz)
         else:
             v_p = moments[:, None, None, 0]
@@ -201,7 +239,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     v_new = transfer.particle_velocity(
         P.v, v_pic, sums[:, 0, 2:4] if transfer.needs_start_velocity else None)
     if transfer.affine:
-        C_new = kinv * jnp.swapaxes(sums[:, 3:5, :2], 1, 2)
+        C_new = _affine_from_moments(sums[:, 3, :2], sums[:, 4, :2], kinv)
     else:
         C_new = P.C
     x_new = P.x + dt * v_pic

@@ -30,7 +30,7 @@ from typing import Callable
 import equinox as eqx
 import jax
 
-__all__ = ["AbstractTransfer", "APIC", "PICFLIP", "FMPM"]
+__all__ = ["AbstractTransfer", "APIC", "PICFLIP", "FMPM", "BodyCut"]
 
 
 class AbstractTransfer(eqx.Module):
@@ -156,4 +156,38 @@ class FMPM(AbstractTransfer):
         if not (isinstance(self.order, int) and self.order >= 1):
             return [f"FMPM(order=...) must be a whole number >= 1 (got {self.order!r}): 1 is "
                     f"PIC, 3-5 the usual choice"]
+        return []
+
+
+class BodyCut(eqx.Module):
+    """Soil particles do not exchange with nodes inside the body (``SimConfig(body_cut=...)``).
+
+    A compatibility rule after Hu et al. (2018, CPIC): every particle is soil, outside the body,
+    so a node inside it lies across the surface from all of them.  Each node's weight is ramped
+    from 1 outside to 0 inside over ``ramp`` cells about the surface (a C¹ smoothstep of its
+    signed distance), and each particle's weights and their gradients are renormalised over
+    the nodes it keeps, so that they still sum to one; APIC's inertia is then the particle's own,
+    ``Σ N_i (x_i − x_p)(x_i − x_p)ᵀ``.  The soil beside the body then no longer shares the nodes
+    inside it with the soil ahead of the face: the body's velocity does not bleed through them.
+    The affine offsets are taken from the kept nodes' weighted centre, so that APIC's scatter
+    adds no momentum of its own (from the particle itself, a flat nose's wide piston loses
+    three quarters of its face stress at 6 cells/R).  It composes with every transfer and
+    contact.  Measured, it does not lower the coarse forces (``benchmarks/README.md``,
+    "Particle–grid transfers"): an option, not the default.
+
+    Attributes:
+        ramp: width of the ramp in grid cells, > 0.
+    """
+
+    ramp: float = eqx.field(static=True, default=1.0, converter=float)
+
+    def node_weight(self, phi, h):
+        """Weight in [0, 1] of nodes at signed distance ``phi`` (m, negative inside) from the
+        body's surface, for grid spacing ``h`` (m)."""
+        t = jax.numpy.clip(0.5 + phi / (self.ramp * h), 0.0, 1.0)
+        return t * t * (3.0 - 2.0 * t)
+
+    def problems(self) -> list[str]:
+        if not self.ramp > 0.0:
+            return [f"BodyCut(ramp=...) must be > 0 cells (got {self.ramp:g})"]
         return []
