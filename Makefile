@@ -17,7 +17,7 @@ demo: $(STAMP)
 	MPLBACKEND=Agg $(PY) -m calibrate.demo
 
 test: $(STAMP)
-	MPLBACKEND=Agg $(PY) -m pytest -q -n 2 --dist worksteal
+	MPLBACKEND=Agg $(PY) -m pytest -q -n 2 --dist loadfile
 
 # Every notebook executed at smoke resolution (studies: outside make test).
 notebooks: $(STAMP)

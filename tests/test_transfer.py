@@ -235,9 +235,11 @@ def test_body_cut_keeps_the_wide_piston_and_differentiates():
         return jnp.mean(res.force[4:]) / (np.pi * R**2)
 
     G0 = float(params.G)
-    value, tangent = jax.jit(lambda G: jax.jvp(face_stress, (G,), (1.0,)))(G0)
+    with_tangent = jax.jit(lambda G: jax.jvp(face_stress, (G,), (1.0,)))
+    value, tangent = with_tangent(G0)
     assert abs(float(value) / sigma - 1) < 0.02, float(value) / sigma
-    fd = float(central_difference(jax.jit(face_stress), G0, rel_step=1e-4))
+    # the differences from the same program's values: one compilation serves both
+    fd = float(central_difference(lambda G: with_tangent(G)[0], G0, rel_step=1e-4))
     assert np.isfinite(float(tangent)) and abs(float(tangent) / fd - 1) < 1e-3, (tangent, fd)
     with pytest.raises(ValueError, match="ramp"):
         jaxpen.simulate(dataclasses.replace(cfg, body_cut=jaxpen.BodyCut(0.0)), params, 276.0)
