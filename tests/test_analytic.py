@@ -316,7 +316,8 @@ def test_traced_wave_speed_is_the_bound_and_its_gradient_the_implicit_one(veloci
     constant's derivative against central differences (at 100 m/s the shock state lies on the
     power law, where n matters; at 300 m/s on the Hugoniot), under jit and vmap alike."""
     p = SandParams()
-    assert float(analytic.wave_speed(velocity, p)) == pytest.approx(
+    # jitted: op by op, the three 1001-point searches dispatch ~200 small programs
+    assert float(jax.jit(analytic.wave_speed)(velocity, p)) == pytest.approx(
         analytic.max_wave_speed(velocity, p), rel=1e-12)
     names = ["M", "n", "A", "B", "G"]
     x0 = jnp.array([float(getattr(p, k)) for k in names] + [velocity])
@@ -333,6 +334,7 @@ def test_traced_wave_speed_is_the_bound_and_its_gradient_the_implicit_one(veloci
         np.testing.assert_allclose(grad[i], fd, rtol=2e-3, err_msg=name,
                                    atol=1e-6 * 3e3 / abs(float(x0[i])))
     assert (abs(grad[1]) > 0) == (velocity < 200.0)  # n only on the power law
-    batch = jax.vmap(lambda A: analytic.wave_speed(velocity, p.replace(A=A)))(jnp.array([450.0, 500.0]))
+    batch = jax.jit(jax.vmap(lambda A: analytic.wave_speed(velocity, p.replace(A=A))))(
+        jnp.array([450.0, 500.0]))
     np.testing.assert_allclose(batch, [analytic.max_wave_speed(velocity, p.replace(A=a))
                                        for a in (450.0, 500.0)], rtol=1e-12)
