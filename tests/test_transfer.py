@@ -161,11 +161,13 @@ def test_fmpm_loss_falls_with_its_order(histories):
     assert 0 < _loss_rate(histories["affine FMPM(4)"], n) < apic / 10
 
 
-def test_gradient_through_fmpm_matches_central_differences():
-    """d(mean force)/dG through a penetration with the affine FMPM transfer (float64)."""
+def test_gradient_through_fmpm_and_the_body_cut_matches_central_differences():
+    """d(mean force)/dG through a penetration with the affine FMPM transfer and the body cut
+    together (float64): reverse mode against central differences, forward mode against
+    reverse mode."""
     cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.01,
                            soil_depth=0.02, headroom=0.005, duration=3e-6,
-                           transfer=jaxpen.FMPM(3, affine=True))
+                           transfer=jaxpen.FMPM(3, affine=True), body_cut=jaxpen.BodyCut())
     params = jaxpen.SandParams()
 
     def mean_force(G):
@@ -173,11 +175,11 @@ def test_gradient_through_fmpm_matches_central_differences():
 
     G0 = float(params.G)
     exact = float(jax.jit(jax.grad(mean_force))(G0))
-    fd = float(central_difference(jax.jit(mean_force), G0, rel_step=1e-4))
+    with_tangent = jax.jit(lambda G: jax.jvp(mean_force, (G,), (1.0,)))
+    # the differences from the forward-mode program's values: one compilation serves both
+    fd = float(central_difference(lambda G: with_tangent(G)[0], G0, rel_step=1e-4))
     assert np.isfinite(exact) and abs(exact / fd - 1) < 1e-4, (exact, fd)
-    # forward mode agrees with reverse mode
-    _, tangent = jax.jvp(mean_force, (G0,), (1.0,))
-    assert abs(float(tangent) / exact - 1) < 1e-8
+    assert abs(float(with_tangent(G0)[1]) / exact - 1) < 1e-8
 
 
 def test_fmpm_runs_vmap_over_velocity_like_a_loop():
