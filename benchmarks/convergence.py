@@ -182,8 +182,10 @@ def piston_history(args):
           "5 µs running means")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
     out, volume = {}, {}
-    for c in args.resolutions:
-        *_, piston = _cases(c, _options(args))
+    runs = [(c, cfl) for c in args.resolutions for cfl in (args.cfls or [None])]
+    for c, cfl in runs:
+        *_, piston = _cases(c, {**_options(args), **({} if cfl is None else {"cfl": cfl})})
+        c = c if cfl is None else f"{c}, cfl {cfl:g}"
         piston = dataclasses.replace(piston, duration=40e-6, outputs=jaxpen.Outputs(
             snapshot_times=tuple(1e-6 * x for x in times)))
         res, *_ = _run(piston, 276.0)
@@ -406,11 +408,11 @@ def main():
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}",
           flush=True)
-    if args.piston_history:
+    if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:
         out = budget(args)
-    elif args.cfls:
+    elif args.cfls and not args.piston_history:
         out = step_study(args)
     elif args.fillets:
         out = fillet_study(args)

@@ -80,8 +80,7 @@ class SimConfig(eqx.Module):
         contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
         transfer: an :class:`~jaxpen.AbstractTransfer` (default :class:`~jaxpen.APIC`;
             :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
-        body_cut: ``None`` (default) or a :class:`~jaxpen.BodyCut`: no exchange between the
-            soil and the nodes inside the body.
+        body_cut: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off the body's nodes).
         volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
         mass_floor: nodes lighter than ``mass_floor · h³`` kg/rad are empty.
         dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.
