@@ -70,12 +70,13 @@ def test_vmap_over_params():
 
 
 def test_jvp_and_grad_match_finite_differences():
-    """Forward mode (jacfwd = batched jvp) of the mean force, the mean contact pressure and the
+    """Forward mode (a jvp per input) of the mean force, the mean contact pressure and the
     mean snapshot density of a cone with wall friction against central differences (the force
     for each calibrated constant and the friction coefficient, the two recorded outputs for M),
     and reverse mode (checkpointed scan) against forward mode to round-off, through all three
     outputs at once; reverse mode also at zero friction, where it must be finite.  One
-    forward-mode and one reverse-mode compilation serve every input: they dominate the cost."""
+    forward-mode and one reverse-mode compilation serve every input and every difference:
+    they dominate the cost."""
     names = ["M", "n", "A", "B", "G", "alpha"]
     cfg = dataclasses.replace(TINY, nose=jaxpen.Cone(0.005, 30.0),
                               outputs=jaxpen.Outputs(pressure_bins=4, snapshot_times=(3e-6,)))
@@ -90,7 +91,11 @@ def test_jvp_and_grad_match_finite_differences():
         return observed(PARAMS.replace(**dict(zip(names, x[:-1]))), x[-1])
 
     x0 = jnp.array([float(getattr(PARAMS, name)) for name in names] + [0.3])
-    fwd = np.asarray(jax.jacfwd(of_x)(x0))  # (output, input)
+    # forward mode one tangent at a time through one jitted jvp, whose primal outputs also give
+    # the central differences below: one forward-mode compilation serves both
+    with_tangent = jax.jit(lambda x, t: jax.jvp(of_x, (x,), (t,)))
+    unit = np.eye(len(x0))
+    fwd = np.stack([np.asarray(with_tangent(x0, jnp.asarray(e))[1]) for e in unit], axis=1)
     # reverse mode of one weighted sum in which each output weighs alike: an error in any
     # output's adjoint shows against forward mode
     weights = 1.0 / np.abs(fwd).max(axis=1)
@@ -102,12 +107,12 @@ def test_jvp_and_grad_match_finite_differences():
     np.testing.assert_allclose(rev, weights @ fwd, rtol=1e-6, atol=1e-9)
     # zero friction: no sliding resistance at all, the safe forms keep the gradient finite
     assert np.all(np.isfinite(np.asarray(grad(x0.at[-1].set(0.0)))))
+    zero = jnp.zeros_like(x0)
     for i, name in enumerate(names + ["friction"]):
-        if name == "friction":
-            fd = central_difference(lambda k: observed(PARAMS, k), 0.3, abs_step=1e-4)
-        else:
-            fd = central_difference(lambda x: observed(with_field(PARAMS, name, x), 0.3),
-                                    float(x0[i]), rel_step=1e-5 if name != "M" else 1e-4)
+        step = dict(abs_step=1e-4) if name == "friction" else dict(
+            rel_step=1e-5 if name != "M" else 1e-4)
+        fd = central_difference(lambda v: with_tangent(x0.at[i].set(v), zero)[0],
+                                float(x0[i]), **step)
         assert abs(fd[0]) > 0, name
         np.testing.assert_allclose(fwd[0, i], fd[0], rtol=1e-3, err_msg=name)
         if name == "M":  # the contact pressure (binned) and the snapshot density
