@@ -50,6 +50,7 @@ from jaxpen import analytic, problems, signals  # noqa: E402
 from jaxpen.convergence import observed_order, richardson  # noqa: E402
 from jaxpen.bodies import rounded_flat_nose  # noqa: E402
 from jaxpen.simulation import _simulate  # noqa: E402
+from calibrate import richardson_weight  # noqa: E402
 
 PARAMS = jaxpen.SandParams()
 R = 0.01
@@ -241,7 +242,7 @@ def fillet_study(args):
         raise SystemExit("--fillets needs three --resolutions: the pair and the target")
     c0, c1 = pair
     p = args.order
-    weight = (c1 ** -p - target ** -p) / (c0 ** -p - c1 ** -p)  # as calibrate.ExtrapolatedModel
+    weight = richardson_weight(c0, c1, p, target)  # as calibrate.ExtrapolatedModel
     keys = ("flat_peak", "flat_qs")
     ref, _ = measure(target, {**_options(args), "corner_fillet": 0.0}, which=("flat",))
     print(f"sharp edge at {target} cells/R: peak {ref['flat_peak']:.1f} kN, "
@@ -412,7 +413,7 @@ def main():
         out = piston_history(args)
     elif args.budget:
         out = budget(args)
-    elif args.cfls and not args.piston_history:
+    elif args.cfls:
         out = step_study(args)
     elif args.fillets:
         out = fillet_study(args)

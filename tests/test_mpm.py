@@ -1,7 +1,6 @@
 """The axisymmetric MPM solver: verification (docs/design.md, verification ladder) on small, fast cases."""
 
 import dataclasses
-import os
 
 import equinox as eqx
 import jax

@@ -199,14 +199,12 @@ def test_body_cut_weights_sum_to_one_and_keep_momentum():
     """``BodyCut``'s renormalised weights sum to one and their gradients to zero (the internal
     forces still balance), and the offsets from the kept nodes' centre have zero weighted sum
     (APIC's scatter adds no momentum), for random stencils and kept fractions."""
+    from jaxpen.mpm.shapes import _weights
     from jaxpen.mpm.step import _cut_at_body
     rng = np.random.default_rng(0)
     f = rng.uniform(0.5, 1.5, size=(50, 2))  # position within the base cell, in cells
-    quad = lambda u: np.stack([0.5 * (1.5 - u) ** 2, 0.75 - (u - 1) ** 2, 0.5 * (u - 0.5) ** 2], -1)  # noqa: E731
-    dquad = lambda u: np.stack([u - 1.5, -2 * (u - 1), u - 0.5], -1)  # noqa: E731
-    wr, wz, dwr, dwz = quad(f[:, 0]), quad(f[:, 1]), dquad(f[:, 0]), dquad(f[:, 1])
-    w, dNr, dNz = (jnp.asarray(a[:, :, None] * b[:, None, :])
-                   for a, b in ((wr, wz), (dwr, wz), (wr, dwz)))
+    (_, wr, dwr), (_, wz, dwz) = _weights(jnp.asarray(f[:, 0])), _weights(jnp.asarray(f[:, 1]))
+    w, dNr, dNz = (a[:, :, None] * b[:, None, :] for a, b in ((wr, wz), (dwr, wz), (wr, dwz)))
     keep = jnp.asarray(rng.uniform(0.0, 1.0, size=(50, 3, 3)) * (rng.uniform(size=(50, 3, 3)) > 0.3))
     w2, dr2, dz2 = _cut_at_body(w, dNr, dNz, keep)
     total = np.asarray(jnp.sum(w * keep, axis=(1, 2)))

@@ -122,11 +122,9 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         # B-spline stencils): APIC's affine scatter then adds no momentum of its own
         dxr = dxr - jnp.sum(w * dxr, axis=(1, 2), keepdims=True)
         dxz = dxz - jnp.sum(w * dxz, axis=(1, 2), keepdims=True)
-        # the particle's own inertia over the nodes it keeps (no longer h²/4 I)
-        D_rr, D_zz = jnp.sum(w * dxr**2, axis=(1, 2)), jnp.sum(w * dxz**2, axis=(1, 2))
-        D_rz = jnp.sum(w * dxr * dxz, axis=(1, 2))
-        det = D_rr * D_zz - D_rz**2
-        kinv = jnp.stack([jnp.stack([D_zz, -D_rz], -1), jnp.stack([-D_rz, D_rr], -1)], -1) / det[:, None, None]
+        # the particle's own inertia over the nodes it keeps (no longer h²/4 I), (N, 2, 2)
+        offsets = jnp.stack(jnp.broadcast_arrays(dxr, dxz), axis=-1)
+        kinv = jnp.linalg.inv(jnp.einsum("nab,nabi,nabj->nij", w, offsets, offsets))
     r_p = P.x[:, 0, None, None]
     vol = (P.mass / P.rho)[:, None, None]
     srr, szz, stt, srz = (P.s[:, k, None, None] for k in range(4))
