@@ -194,14 +194,15 @@ def piston_history(args):
         err = 100 * (np.asarray(res.force) / S / sigma - 1)
         mean = np.convolve(err, np.ones(5) / 5, mode="same")
         t = np.asarray(res.t) * 1e6
-        row = [float(mean[np.searchsorted(t, x)]) for x in times]
+        sample = lambda x: int(np.argmin(np.abs(t - x)))  # noqa: E731  (the output at x µs)
+        row = [float(mean[sample(x)]) for x in times]
         out[str(c)] = row
         print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |", flush=True)
         # the particles' volume (sum of m / rho, per radian) against the container below the face
         snap, depth = res.snapshots, np.asarray(res.depth)
         volume[str(c)] = [
             float(np.sum(np.asarray(snap.mass) / np.asarray(snap.density[k]))
-                  / (0.5 * R**2 * (piston.soil_depth - depth[np.argmin(np.abs(t - 1e6 * ts))]))
+                  / (0.5 * R**2 * (piston.soil_depth - depth[sample(1e6 * ts)]))
                   - 1.0) * 100 for k, ts in enumerate(np.asarray(snap.t))]
     print("\nthe particles' volume against the soil's geometric volume (%)")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
