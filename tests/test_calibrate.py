@@ -215,40 +215,31 @@ def test_analytic_twin_bundled_noisy_data():
     assert 0.5 < r.chi2_reduced < 2.0
 
 
-def test_mpm_model_in_float32_predicts_what_float64_does():
-    # the runs in single precision, the residuals (and so the fit) in double
+def test_an_extrapolated_mpm_model_combines_its_two_runs_and_runs_in_float32():
+    # each test at its own velocity's step, through the static key of both resolutions; the
+    # coarse model's float64 runs also serve as the reference of its float32 twin (the runs in
+    # single precision, the residuals, and so the fit, in double)
     rows = tuple(Measurement("flat", 0.0, 0.01, v, "peak_force", 1.0, 1.0, "grid")
                  for v in (200.0, 300.0))
     tests, space = TestSet(rows), ParameterSpace(("A",))
     u = jnp.asarray(space.to_unconstrained(SandParams()))
-    out = {}
-    for dtype in ("float64", "float32"):
-        model = calibrate.make_model("mpm", resolution=2, max_duration=20e-6, dtype=dtype)
-        r = _compiled(tests, model, space)[2](u)
-        assert r.dtype == jnp.float64
-        out[dtype] = 1.0 - np.asarray(r)  # residual = (1 - model)/1
-    assert np.all(out["float64"] > 1e3)
-    np.testing.assert_allclose(out["float32"], out["float64"], rtol=1e-3)
-    assert not np.array_equal(out["float32"], out["float64"])  # it did run in float32
-
-
-def test_an_extrapolated_mpm_model_combines_its_two_runs():
-    # each test at its own velocity's step, through the static key of both resolutions
-    rows = tuple(Measurement("flat", 0.0, 0.01, v, "peak_force", 1.0, 1.0, "grid")
-                 for v in (200.0, 300.0))
-    tests, space = TestSet(rows), ParameterSpace(("A",))
-    u = jnp.asarray(space.to_unconstrained(SandParams()))
-    coarse, fine = (calibrate.make_model("mpm", resolution=c, max_duration=20e-6)
-                    for c in (2, 3))
+    coarse, fine, single = (calibrate.make_model("mpm", resolution=c, max_duration=20e-6, **kw)
+                            for c, kw in ((2, {}), (3, {}), (2, dict(dtype="float32"))))
     ext = calibrate.ExtrapolatedModel(coarse, fine, order=1.0, target_resolution=6)
     f = {}
-    for name, model in (("coarse", coarse), ("fine", fine), ("ext", ext)):
+    for name, model in (("coarse", coarse), ("fine", fine), ("ext", ext), ("float32", single)):
         key = model.static_key(tests, SandParams())
-        f[name] = 1.0 - np.asarray(_compiled(tests, model, space, key)[2](u))
+        r = _compiled(tests, model, space, key)[2](u)
+        assert r.dtype == jnp.float64
+        f[name] = 1.0 - np.asarray(r)  # residual = (1 - model)/1
     w = (1 / 3 - 1 / 6) / (1 / 2 - 1 / 3)
     assert ext.weight == pytest.approx(w)
     np.testing.assert_allclose(f["ext"], f["fine"] + w * (f["fine"] - f["coarse"]), rtol=1e-12)
     assert not np.allclose(f["fine"], f["coarse"], rtol=1e-3)
+    assert np.all(f["coarse"] > 1e3)
+    np.testing.assert_allclose(f["float32"], f["coarse"], rtol=1e-3)
+    assert not np.array_equal(f["float32"], f["coarse"])  # it did run in float32
+
 
 def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     model = calibrate.make_model("mpm", resolution=2, max_duration=40e-6)

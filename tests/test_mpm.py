@@ -218,8 +218,10 @@ def test_soil_time_step_follows_the_constants_and_differentiates_through_them():
                                 duration=lay.n_out * interval)
     held = lambda x: jnp.mean(jaxpen.simulate(fixed, PARAMS.replace(A=x[0], G=x[1]),  # noqa: E731
                                               276.0).force[2:])
-    np.testing.assert_allclose(held(x0), mean_force(x0), rtol=1e-12)
-    assert abs(float(jax.jacfwd(held)(x0)[0]) / fwd[0] - 1) > 1e-2
+    # the value and the derivative in A of the held step from one program
+    held_force, held_slope = jax.jit(lambda x: jax.jvp(held, (x,), (jnp.array([1.0, 0.0]),)))(x0)
+    np.testing.assert_allclose(held_force, mean_force(x0), rtol=1e-12)
+    assert abs(float(held_slope) / fwd[0] - 1) > 1e-2
     with pytest.raises(ValueError, match="wave_speed"):
         jaxpen.simulate(dataclasses.replace(cfg, wave_speed=0.9 * c), PARAMS, 276.0)
     with pytest.raises(ValueError, match="soil_time_step"):
