@@ -94,10 +94,16 @@ def parse_transfer(text):
         f"unknown transfer {text!r}: apic, pic, flip:F, fmpm:K or afmpm:K (affine FMPM)")
 
 
+def _grading(text):
+    fine, growth, cells = text.split(",")
+    return jaxpen.RadialGrading(float(fine), float(growth), int(cells))
+
+
 def _options(args):
     """The configuration fields every series of a run shares: contact, transfer, precision."""
     return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype,
-            "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut)}
+            "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
+            "radial_grading": args.radial_grading}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -122,6 +128,7 @@ def _cases(cells, overrides):
     hemi = problems.inverse_experiment("hemisphere", cells_per_radius=cells, **ov)
     cone = problems.constant_rate("cone", half_angle_deg=30.0, cells_per_radius=cells, **ov)
     ov.pop("container_radius", None)
+    ov.pop("radial_grading", None)  # the wide piston fills the container: nothing to grade
     piston = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=cells,
                               soil_depth=0.06, headroom=0.01, duration=30e-6,
                               output_interval=1e-6, **ov)
@@ -284,7 +291,9 @@ def convergence(args):
               + ", ".join(f"{k} {v:.4g}" for k, v in rows[c].items() if not isinstance(v, list)),
               flush=True)
     summary = render(rows, costs, args.contact)
-    summary["label"] = f"{args.transfer!r}, {args.dtype}"
+    summary["label"] = ", ".join(
+        [repr(args.transfer), args.dtype]
+        + [repr(v) for v in (_options(args)["body_cut"], args.radial_grading) if v is not None])
     return summary
 
 
@@ -390,6 +399,9 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--body-cut", type=float, metavar="RAMP",
                     help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
+    ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS",
+                    help="jaxpen.RadialGrading(FINE nose radii of uniform cells, outer cells "
+                         "GROWTH x h, grown over CELLS cells); the piston stays uniform")
     ap.add_argument("--fillets", type=lambda s: [float(x) for x in s.split(",")],
                     help="flat-edge study: these fillets (cells) at a pair of --resolutions, "
                          "extrapolated to the third")
@@ -408,8 +420,8 @@ def main():
         return
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
-    print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}",
-          flush=True)
+    print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}, "
+          f"radial grading {args.radial_grading!r}", flush=True)
     if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:

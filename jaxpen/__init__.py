@@ -13,7 +13,8 @@ The public API; everything else lives in private or topical modules:
   :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.mpm.contact`;
 * particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
   :class:`PICFLIP`, :class:`FMPM`, and :class:`BodyCut` (``SimConfig(body_cut=...)``),
-  :mod:`jaxpen.mpm.transfer_schemes`;
+  :mod:`jaxpen.mpm.transfer_schemes`; a radially graded grid :class:`RadialGrading`
+  (``SimConfig(radial_grading=...)``, :mod:`jaxpen.mpm.grid`);
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; the verification references (:mod:`jaxpen.reference`):
   analytic relations and the exact shock :mod:`jaxpen.analytic`, the 1D column
@@ -33,6 +34,7 @@ from .bodies import AbstractNose, Cone, FlatNose, Hemisphere, Ogive, Profile
 from .config import Outputs, SimConfig
 from .drives import AbstractDrive, ConstantVelocity, FreeFlight
 from .mpm import contact, transfer_schemes as transfer
+from .mpm.grid import RadialGrading
 from .mpm.contact import (AbstractContact, NodeBandContact, ParticleDetectedNodeContact,
                           ParticlePenalty)
 from .mpm.transfer_schemes import APIC, FMPM, PICFLIP, AbstractTransfer, BodyCut
@@ -54,7 +56,8 @@ del _old, _module
 __all__ = [
     "AbstractNose", "Cone", "FlatNose", "Hemisphere", "Ogive", "Profile",
     "SimConfig", "Outputs", "AbstractContact", "ParticlePenalty", "ParticleDetectedNodeContact",
-    "NodeBandContact", "AbstractTransfer", "APIC", "PICFLIP", "FMPM", "BodyCut", "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
+    "NodeBandContact", "AbstractTransfer", "APIC", "PICFLIP", "FMPM", "BodyCut", "RadialGrading",
+    "AbstractDrive", "ConstantVelocity", "FreeFlight", "MeasuringRod",
     "RodProperties", "Result", "UnstableRunError", "simulate", "sharded_vmap",
     "SandParams", "AbstractSoil", "TabulatedSoil", "load_soil", "soil", "soil_model", "analytic", "problems", "signals", "convergence",
 ]

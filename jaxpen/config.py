@@ -21,6 +21,7 @@ import numpy as np
 from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .mpm.contact import AbstractContact, ParticlePenalty
+from .mpm.grid import RadialGrading, RadialMap
 from .mpm.transfer_schemes import APIC, AbstractTransfer, BodyCut
 from .rod import MeasuringRod
 
@@ -80,7 +81,8 @@ class SimConfig(eqx.Module):
         contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
         transfer: an :class:`~jaxpen.AbstractTransfer` (default :class:`~jaxpen.APIC`;
             :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
-        body_cut: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off the body's nodes).
+        body_cut, radial_grading: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off
+            the body's nodes), a :class:`~jaxpen.RadialGrading` (cells growing toward the wall).
         volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
         mass_floor: nodes lighter than ``mass_floor · h³`` kg/rad are empty.
         dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.
@@ -110,6 +112,7 @@ class SimConfig(eqx.Module):
     mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
     transfer: AbstractTransfer = eqx.field(static=True, default=APIC())
     body_cut: BodyCut | None = eqx.field(static=True, default=None)
+    radial_grading: RadialGrading | None = eqx.field(static=True, default=None)
     dtype: str = eqx.field(static=True, default="float64")
     outputs: Outputs = eqx.field(static=True, default=Outputs())
 
@@ -153,7 +156,7 @@ def cfl_time_step(config: SimConfig, wave_speed=None):
 class Layout(NamedTuple):
     """Grid and time stepping derived from a :class:`SimConfig` (all static)."""
 
-    h: float  # grid spacing, m
+    h: float  # grid spacing (with radial grading: the smallest, in r; always that in z), m
     n_r: int  # cells in r: nodes i = 0..n_r at r = i h, plus ghosts i = -1 (mirror), n_r + 1
     n_z: int  # cells in z: nodes j = 0..n_z at z = z_lo + j h, plus ghosts j = -1, n_z + 1
     z_lo: float  # top of the grid (z = -headroom), m
@@ -161,7 +164,17 @@ class Layout(NamedTuple):
     steps_per_output: int
     n_out: int
     particles: np.ndarray  # initial particle positions (N, 2), m
-    particle_area: float  # r–z area of one particle, m²
+    particle_area: float | np.ndarray  # r–z area of one particle (graded: of each, (N,)), m²
+    radial: RadialMap | None = None  # the map r(xi) of a graded grid; None: r = h xi
+
+    def node_radius(self, i):
+        """Radius of node (or logical coordinate) ``i``, m."""
+        return i * self.h if self.radial is None else self.radial.radius(i)
+
+    @property
+    def wall_radius(self) -> float:
+        """The container's radius (the last node row), m."""
+        return float(self.node_radius(self.n_r))
 
     @property
     def rows(self) -> int:
@@ -183,7 +196,12 @@ def layout(config: SimConfig) -> Layout:
 @functools.lru_cache(maxsize=64)
 def _layout(config: SimConfig) -> Layout:
     h = config.h
-    n_r = int(round(config.container_radius / h))
+    radial = None
+    if config.radial_grading is not None:
+        radial = config.radial_grading.radial_map(h, config.nose.radius, config.container_radius)
+        n_r = radial.n_r
+    else:
+        n_r = int(round(config.container_radius / h))
     n_soil = int(round(config.soil_depth / h))
     n_head = int(math.ceil(config.headroom / h - 1e-9))
     z_lo = -n_head * h
@@ -197,13 +215,20 @@ def _layout(config: SimConfig) -> Layout:
     n_out = max(1, int(round(config.duration / config.output_interval)))
     ppc = config.particles_per_cell
     # Particles at the Gauss-like centres of ppc × ppc sub-cells: never on r = 0.
+    # (graded: the sub-cells of the logical coordinate, each particle the area of its own)
     frac = (np.arange(ppc) + 0.5) / ppc
-    rr = (np.arange(n_r)[:, None] + frac[None, :]).ravel() * h
+    xi = (np.arange(n_r)[:, None] + frac[None, :]).ravel()
     zz = (np.arange(n_soil)[:, None] + frac[None, :]).ravel() * h
+    if radial is None:
+        rr, width = xi * h, np.full_like(xi, h / ppc)
+    else:  # at the middle of its sub-cell in r, so that the mass rho0 A r is the sub-cell's
+        inner, outer = radial.radius(xi - 0.5 / ppc), radial.radius(xi + 0.5 / ppc)
+        rr, width = 0.5 * (inner + outer), outer - inner
     R, Z = np.meshgrid(rr, zz, indexing="ij")
     particles = np.stack([R.ravel(), Z.ravel()], axis=-1)
+    area = (h / ppc) ** 2 if radial is None else np.repeat(width * h / ppc, len(zz))
     return Layout(h=h, n_r=n_r, n_z=n_z, z_lo=z_lo, dt=dt, steps_per_output=steps_per_output,
-                  n_out=n_out, particles=particles, particle_area=(h / ppc) ** 2)
+                  n_out=n_out, particles=particles, particle_area=area, radial=radial)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -336,6 +361,12 @@ def config_problems(config, velocity=None) -> list[str]:
                             f"{config.body_cut!r}")
         else:
             problems.extend(config.body_cut.problems())
+    if config.radial_grading is not None:
+        if not isinstance(config.radial_grading, RadialGrading):
+            problems.append(f"radial_grading must be None or jaxpen.RadialGrading(...), got "
+                            f"{config.radial_grading!r}")
+        else:
+            problems.extend(config.radial_grading.problems(R, h, config.container_radius))
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
     if not isinstance(config.contact, AbstractContact):

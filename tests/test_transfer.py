@@ -162,12 +162,13 @@ def test_fmpm_loss_falls_with_its_order(histories):
 
 
 def test_gradient_through_fmpm_and_the_body_cut_matches_central_differences():
-    """d(mean force)/dG through a penetration with the affine FMPM transfer and the body cut
-    together (float64): reverse mode against central differences, forward mode against
-    reverse mode."""
-    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.01,
+    """d(mean force)/dG through a penetration with the affine FMPM transfer, the body cut and
+    a radially graded grid together (float64): reverse mode against central differences,
+    forward mode against reverse mode."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3, container_radius=0.015,
                            soil_depth=0.02, headroom=0.005, duration=3e-6,
-                           transfer=jaxpen.FMPM(3, affine=True), body_cut=jaxpen.BodyCut())
+                           transfer=jaxpen.FMPM(3, affine=True), body_cut=jaxpen.BodyCut(),
+                           radial_grading=jaxpen.RadialGrading(1.7, 2.0, 2))
     params = jaxpen.SandParams()
 
     def mean_force(G):

@@ -1,7 +1,8 @@
 """Axisymmetric material point method, private to :mod:`jaxpen`.
 
 One concept per module: ``state`` (the pytrees carried by the time loop), ``shapes``
-(quadratic B-spline stencils with the axis mirror), ``transfers`` (particle-to-grid and
+(quadratic B-spline stencils with the axis mirror), ``grid`` (the radially graded grid of
+``SimConfig(radial_grading=...)``), ``transfers`` (particle-to-grid and
 grid-to-particle), ``transfer_schemes`` (the swappable velocity transfer of
 ``SimConfig(transfer=...)``: APIC, PICFLIP, FMPM), ``contact`` (the swappable body-soil contact
 of ``SimConfig(contact=...)``) and ``step`` (the one pure step function,

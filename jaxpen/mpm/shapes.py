@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ..config import Layout
@@ -26,12 +27,31 @@ def stencil(x: Float[Array, "N 2"], lay: Layout):
         ``wr``, ``wz``: 1D weights of the nodes ``br + a``, ``bz + b`` (a, b = 0, 1, 2), (N, 3);
         ``dwr``, ``dwz``: their derivatives, 1/m, (N, 3);
         ``dxr``, ``dxz``: node minus particle coordinate, m (the mirror node at r = -h), (N, 3).
+
+    On a graded grid (``lay.radial``) the r weights are those of the logical coordinate, ``dxr``
+    is taken from the nodes' weighted centre, and the dict also holds ``xi`` (the logical
+    coordinate), ``spacing`` (the local cell size, m) and ``inertia_r`` (``Σ w dxr²``, m²),
+    each (N,).
     """
     h = lay.h
-    br, wr, dwr = _weights(x[:, 0] / h)
-    bz, wz, dwz = _weights((x[:, 1] - lay.z_lo) / h)
     k = jnp.arange(3, dtype=x.dtype)
+    if lay.radial is None:
+        br, wr, dwr = _weights(x[:, 0] / h)
+        dwr, dxr = dwr / h, (br[:, None] + k) * h - x[:, :1]
+        graded = {}
+    else:  # B-splines of the logical coordinate; d/dr = d/dxi over the local spacing
+        xi = lay.radial.logical(x[:, 0])
+        br, wr, dwr = _weights(xi)
+        spacing = lay.radial.spacing(xi)
+        dwr = dwr / spacing[:, None]
+        # node radii from a table of the rows i = -1 .. n_r + 1 (a gather, not three maps)
+        table = jnp.asarray(lay.radial.radius(np.arange(-1.0, lay.n_r + 2.0)), x.dtype)
+        dxr = table[br.astype(jnp.int32)[:, None] + 1 + jnp.arange(3)] - x[:, :1]
+        # offsets from the nodes' weighted centre (on uniform nodes the particle itself), and
+        # the radial inertia about it (uniform: h²/4)
+        dxr = dxr - jnp.sum(wr * dxr, axis=1, keepdims=True)
+        graded = dict(xi=xi, spacing=spacing, inertia_r=jnp.sum(wr * dxr**2, axis=1))
+    bz, wz, dwz = _weights((x[:, 1] - lay.z_lo) / h)
     base = (br.astype(jnp.int32) + 1) * (lay.n_z + 1) + (bz.astype(jnp.int32) + 1)
-    return dict(base=base, wr=wr, wz=wz, dwr=dwr / h, dwz=dwz / h,
-                dxr=(br[:, None] + k) * h - x[:, :1],
-                dxz=(lay.z_lo + (bz[:, None] + k) * h) - x[:, 1:])
+    return dict(base=base, wr=wr, wz=wz, dwr=dwr, dwz=dwz / h, dxr=dxr,
+                dxz=(lay.z_lo + (bz[:, None] + k) * h) - x[:, 1:], **graded)

@@ -26,11 +26,13 @@ from .state import Dynamic, State
 _TWO_PI = 2.0 * np.pi
 
 
-def _cell_mean(value, volume, x, lay):
+def _cell_mean(value, volume, x, lay, xi):
     """Volume-weighted mean of a per-particle ``value`` over the particles of each grid cell,
-    read back at the particles (mean dilatation: one volumetric strain rate per cell)."""
+    read back at the particles (mean dilatation: one volumetric strain rate per cell); ``xi``:
+    the particles' logical radial coordinate (graded grid) or ``None``."""
     n_cells_z = lay.n_z
-    i = jnp.clip(jnp.floor(x[:, 0] / lay.h).astype(jnp.int32), 0, lay.n_r - 1)
+    xi = x[:, 0] / lay.h if xi is None else xi
+    i = jnp.clip(jnp.floor(xi).astype(jnp.int32), 0, lay.n_r - 1)
     j = jnp.clip(jnp.floor((x[:, 1] - lay.z_lo) / lay.h).astype(jnp.int32), 0, n_cells_z - 1)
     cell = i * n_cells_z + j
     n = lay.n_r * n_cells_z
@@ -64,11 +66,13 @@ def _cut_at_body(w, dNr, dNz, keep):
 
 def _affine_from_moments(first_r, first_z, inertia_inv):
     """APIC's ``C[i, j] = Σ_n N_n v_i (x_n − x_p)_j (D⁻¹)`` from the first moments of the
-    nodal field (N, 2) each, with ``inertia_inv`` a scalar (uniform B-splines: 4/h²) or the
-    particles' own (N, 2, 2)."""
+    nodal field (N, 2) each, with ``inertia_inv`` a scalar (uniform B-splines: 4/h²), the
+    particles' own diagonal (N, 2) or their own (N, 2, 2)."""
     B = jnp.stack([first_r, first_z], axis=-1)  # B[:, i, j]
     if jnp.ndim(inertia_inv) == 0:
         return inertia_inv * B
+    if jnp.ndim(inertia_inv) == 2:
+        return B * inertia_inv[:, None, :]
     return jnp.einsum("nij,njk->nik", B, inertia_inv)
 
 
@@ -76,7 +80,7 @@ def _grid_constants(config: SimConfig, dtype):
     lay = layout(config)
     i = np.arange(lay.rows)[:, None]
     c = np.arange(lay.cols)[None, :]
-    r = np.broadcast_to(i * lay.h, (lay.rows, lay.cols)).ravel()
+    r = np.broadcast_to(lay.node_radius(i.astype(float)), (lay.rows, lay.cols)).ravel()
     z = np.broadcast_to(lay.z_lo + (c - 1) * lay.h, (lay.rows, lay.cols)).ravel()
     fix_r = np.broadcast_to((i == 0) | (i >= lay.n_r), (lay.rows, lay.cols)).ravel()
     fix_z = np.broadcast_to(c - 1 >= lay.n_z, (lay.rows, lay.cols)).ravel()
@@ -113,6 +117,8 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     dNz = outer(st["wr"], st["dwz"])
     dxr, dxz = st["dxr"][:, :, None], st["dxz"][:, None, :]
     kinv = 4.0 / h**2  # inverse inertia of quadratic B-splines
+    if lay.radial is not None:  # the radial one is the particle's own (offsets centred)
+        kinv = jnp.stack([1.0 / st["inertia_r"], jnp.full_like(st["inertia_r"], kinv)], -1)
     if config.body_cut is not None:
         phi = config.nose.sdf(node_r, node_z - body.tip)
         node_keep = config.body_cut.node_weight(phi, h).reshape(lay.rows, lay.cols, 1)
@@ -241,14 +247,14 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     else:
         C_new = P.C
     x_new = P.x + dt * v_pic
-    r_max = lay.n_r * h
+    r_max = lay.wall_radius
     x_new = jnp.stack([jnp.clip(x_new[:, 0], 0.05 * h / config.particles_per_cell, r_max),
                        jnp.clip(x_new[:, 1], lay.z_lo, lay.z_lo + lay.n_z * h)], axis=-1)
 
     # --- soil update -----------------------------------------------------------------------
     tr_d = L[:, 0, 0] + L[:, 1, 1] + hoop
     if config.volumetric == "cell":
-        tr_d = _cell_mean(tr_d, P.mass / P.rho, P.x, lay)
+        tr_d = _cell_mean(tr_d, P.mass / P.rho, P.x, lay, st.get("xi"))
     rho = P.rho * jnp.exp(-dt * tr_d)
     # Materialise the inputs of the soil model: without the barrier XLA fuses (and recomputes)
     # the whole gather/reduction chain into each of the Bézier Newton iterations.
@@ -257,8 +263,10 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     s_new = params.deviator_update(P.s, L, hoop, dt, p=p_new)
     c = safe_sqrt(slope + 4.0 * params.G / (3.0 * rho))
     compress = tr_d < 0
-    q = jnp.where(compress, rho * h * (config.viscosity_linear * c * (-tr_d)
-                                       + config.viscosity_quadratic * h * tr_d**2), 0.0)
+    # the viscosity's length: the particle's cell (graded: its larger, radial, size)
+    h_q = h if lay.radial is None else st["spacing"]
+    q = jnp.where(compress, rho * h_q * (config.viscosity_linear * c * (-tr_d)
+                                         + config.viscosity_quadratic * h_q * tr_d**2), 0.0)
     speed = jax.lax.stop_gradient(c + safe_sqrt(jnp.sum(v_new**2, axis=-1)))
     cfl = jnp.max(speed) * dt / h
 

@@ -1,0 +1,109 @@
+"""The radially graded grid (``SimConfig(radial_grading=RadialGrading(...))``): the map, its
+stencils, and a run that is the uniform grid's where the cells are alike."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxpen
+from jaxpen.config import layout
+from jaxpen.mpm.shapes import stencil
+
+R = 0.005
+
+
+@pytest.mark.parametrize("cells", [3, 4, 8, 16])
+def test_radial_map_puts_the_wall_on_a_node_and_inverts(cells):
+    h = R / cells
+    grading = jaxpen.RadialGrading(fine_radii=2.0, growth=3.0, transition_cells=4)
+    m = grading.radial_map(h, R, 4 * R)
+    assert m.radius(float(m.n_r)) == pytest.approx(4 * R, rel=1e-12)
+    assert m.radius(-1.0) == pytest.approx(-h, rel=1e-12)  # the axis mirror node, as uniform
+    assert m.n_r < 4 * cells  # fewer cells than the uniform grid
+    xi = np.linspace(-1.0, m.n_r + 1.0, 2001)
+    r = m.radius(xi)
+    assert np.all(np.diff(r) > 0)
+    np.testing.assert_allclose(np.asarray(m.logical(jnp.asarray(r))), xi, atol=1e-9)
+    # C¹: the spacing is the derivative of the map, and continuous (no jump between cells
+    # beyond the growth ratio per cell)
+    dr = np.gradient(r, xi)
+    np.testing.assert_allclose(dr, m.spacing(xi), rtol=2e-3)
+    ratio = m.spacing(xi[1:]) / m.spacing(xi[:-1])
+    assert ratio.max() < 1.01
+    assert m.spacing(0.0) == pytest.approx(h) and m.outer_spacing > 1.5 * h
+
+
+def test_graded_stencil_is_a_partition_of_unity_with_centred_offsets():
+    """The B-splines of the logical coordinate sum to one, their r-derivatives (the ξ one over
+    the spacing) to zero and agree with the derivative of the weights themselves; the offsets
+    from the nodes' weighted centre have zero weighted sum, and the inertia is their second
+    moment (h²/4 where the cells are uniform)."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=4, container_radius=4 * R,
+                           soil_depth=0.02, headroom=0.004, duration=6e-6,
+                           radial_grading=jaxpen.RadialGrading())
+    lay = layout(cfg)
+    h = lay.h
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(np.stack([rng.uniform(0.01 * h, 4 * R, 400), rng.uniform(0, 0.02, 400)], -1))
+    at = jax.jit(lambda p: stencil(p, lay))
+    st = at(x)
+    np.testing.assert_allclose(np.sum(st["wr"], 1), 1.0, atol=1e-14)
+    np.testing.assert_allclose(np.sum(st["dwr"], 1) * h, 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.sum(st["wr"] * st["dxr"], 1) / h, 0.0, atol=1e-12)
+    np.testing.assert_allclose(st["inertia_r"], np.sum(st["wr"] * st["dxr"] ** 2, 1))
+    uniform = np.asarray(x[:, 0]) < lay.radial.r_fine - 1.5 * h
+    np.testing.assert_allclose(np.asarray(st["inertia_r"])[uniform], h**2 / 4, rtol=1e-10)
+    # d w / d r by central differences through the map, against the stencil's own derivative
+    # (particles away from the cell faces, where the stencil's base node changes)
+    xi = np.asarray(st["xi"])
+    inside = np.abs(xi - np.floor(xi) - 0.5) > 0.05
+    dr = jnp.asarray([1e-7 * h, 0.0])
+    dw = (np.asarray(at(x + dr)["wr"]) - np.asarray(at(x - dr)["wr"])) / (2e-7 * h)
+    np.testing.assert_allclose(dw[inside], np.asarray(st["dwr"])[inside], rtol=1e-6,
+                               atol=1e-6 / h)
+
+
+def test_graded_grid_runs_as_the_uniform_one_and_differentiates():
+    """Where the body and the early flow meet only uniform cells (2R of them), the graded run
+    gives the uniform run's force within 1 %; the mass on the grid is the particles' (the
+    weights' partition of unity, the sub-cell areas summing to the container's); one vmapped
+    jvp program gives the force, its derivative in G, and the central difference that checks
+    it."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=4, container_radius=4 * R,
+                           soil_depth=0.03, headroom=0.004, duration=8e-6)
+    graded = dataclasses.replace(cfg, radial_grading=jaxpen.RadialGrading())
+    params = jaxpen.SandParams()
+    assert layout(graded).particles.shape[0] < 0.8 * layout(cfg).particles.shape[0]
+    soil_mass = float(params.rho0) * np.pi * (4 * R) ** 2 * 0.03
+    uniform = jaxpen.simulate(cfg, params, 276.0).check()
+    np.testing.assert_allclose(np.asarray(uniform.total_mass), soil_mass, rtol=1e-12)
+
+    def observed(G):  # the mean force, N, and the least mass on the grid over the soil's
+        res = jaxpen.simulate(graded, params.replace(G=G), 276.0)
+        return jnp.stack([jnp.mean(res.force), jnp.min(res.total_mass) / soil_mass])
+
+    G0 = float(params.G)
+    step = 1e-4 * G0
+    Gs = jnp.array([G0 - step, G0, G0 + step])
+    values, slopes = jax.jit(jax.vmap(lambda G: jax.jvp(observed, (G,), (1.0,))))(Gs)
+    values, slopes = np.asarray(values), np.asarray(slopes)
+    assert abs(values[1, 1] - 1) < 1e-12
+    assert abs(values[1, 0] / float(jnp.mean(uniform.force)) - 1) < 0.01
+    fd = (values[2, 0] - values[0, 0]) / (2 * step)
+    assert np.all(np.isfinite(slopes)) and abs(slopes[1, 0] / fd - 1) < 1e-3, (slopes, fd)
+
+
+def test_a_bad_grading_is_refused_before_running():
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=4, container_radius=4 * R,
+                           soil_depth=0.02, headroom=0.004, duration=6e-6)
+    for grading, match in ((jaxpen.RadialGrading(growth=1.0), "growth"),
+                           (jaxpen.RadialGrading(fine_radii=1.1), "fine_radii"),
+                           (jaxpen.RadialGrading(fine_radii=3.9), "container"),
+                           (jaxpen.RadialGrading(transition_cells=0), "transition_cells")):
+        with pytest.raises(ValueError, match=match):
+            jaxpen.simulate(dataclasses.replace(cfg, radial_grading=grading), velocity=276.0)
+    with pytest.raises(ValueError, match="radial_grading"):
+        jaxpen.simulate(dataclasses.replace(cfg, radial_grading="yes"), velocity=276.0)
