@@ -95,8 +95,9 @@ def parse_transfer(text):
 
 
 def _grading(text):
-    fine, growth, cells = text.split(",")
-    return jaxpen.RadialGrading(float(fine), float(growth), int(cells))
+    fine, growth, cells, *refinement = text.split(",")
+    return jaxpen.RadialGrading(float(fine), float(growth), int(cells),
+                                int(refinement[0]) if refinement else 1)
 
 
 def _options(args):
@@ -399,9 +400,10 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--body-cut", type=float, metavar="RAMP",
                     help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
-    ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS",
-                    help="jaxpen.RadialGrading(FINE nose radii of uniform cells, outer cells "
-                         "GROWTH x h, grown over CELLS cells); the piston stays uniform")
+    ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS[,REFINE]",
+                    help="jaxpen.RadialGrading(FINE nose radii of uniform cells of h / REFINE, "
+                         "outer cells GROWTH x h, grown over CELLS cells); the piston stays "
+                         "uniform")
     ap.add_argument("--fillets", type=lambda s: [float(x) for x in s.split(",")],
                     help="flat-edge study: these fillets (cells) at a pair of --resolutions, "
                          "extrapolated to the third")

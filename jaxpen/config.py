@@ -150,7 +150,13 @@ def cfl_time_step(config: SimConfig, wave_speed=None):
     """The step ``cfl · h / (c + max_velocity)``, s, for the wave speed ``c`` (m/s; a number or
     a traced array); default the static estimate :func:`max_wave_speed` of ``config``."""
     c = max_wave_speed(config) if wave_speed is None else wave_speed
-    return config.cfl * config.h / (c + config.max_velocity)
+    return config.cfl * smallest_cell(config) / (c + config.max_velocity)
+
+
+def smallest_cell(config: SimConfig) -> float:
+    """The smallest cell size, m: ``h``, or a refined radial grading's ``h / refinement``."""
+    grading = config.radial_grading
+    return config.h if grading is None else config.h / grading.refinement
 
 
 class Layout(NamedTuple):
@@ -170,6 +176,11 @@ class Layout(NamedTuple):
     def node_radius(self, i):
         """Radius of node (or logical coordinate) ``i``, m."""
         return i * self.h if self.radial is None else self.radial.radius(i)
+
+    @property
+    def h_min(self) -> float:
+        """The smallest cell size, m (the step's)."""
+        return self.h if self.radial is None else min(self.h, self.radial.h)
 
     @property
     def wall_radius(self) -> float:

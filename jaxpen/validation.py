@@ -164,7 +164,7 @@ def _time_step_problem(config, params) -> str | None:
                                           for f in defaults):
         return None  # the paper's sand: the default time step is sized for it
     c = max_wave_speed(config.max_velocity, params)
-    cfl = lay.dt * (c + config.max_velocity) / lay.h
+    cfl = lay.dt * (c + config.max_velocity) / lay.h_min
     if cfl <= 1.0:
         return None
     sized = ("the paper's sand" if config.wave_speed is None

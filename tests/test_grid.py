@@ -102,8 +102,27 @@ def test_a_bad_grading_is_refused_before_running():
     for grading, match in ((jaxpen.RadialGrading(growth=1.0), "growth"),
                            (jaxpen.RadialGrading(fine_radii=1.1), "fine_radii"),
                            (jaxpen.RadialGrading(fine_radii=3.9), "container"),
-                           (jaxpen.RadialGrading(transition_cells=0), "transition_cells")):
+                           (jaxpen.RadialGrading(transition_cells=0), "transition_cells"),
+                           (jaxpen.RadialGrading(refinement=0), "refinement")):
         with pytest.raises(ValueError, match=match):
             jaxpen.simulate(dataclasses.replace(cfg, radial_grading=grading), velocity=276.0)
     with pytest.raises(ValueError, match="radial_grading"):
         jaxpen.simulate(dataclasses.replace(cfg, radial_grading="yes"), velocity=276.0)
+
+
+def test_refined_radial_cells_set_the_step():
+    """``refinement=2``: uniform radial cells of h/2 (the mirror node at -h/2), the z cells h,
+    the step and the CFL check that of the smallest cell, the particles sized to their cells."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=4, container_radius=4 * R,
+                           soil_depth=0.02, headroom=0.004, duration=6e-6, output_interval=0.5e-6)
+    plain = dataclasses.replace(cfg, radial_grading=jaxpen.RadialGrading())
+    refined = dataclasses.replace(cfg, radial_grading=jaxpen.RadialGrading(refinement=2))
+    a, b = layout(plain), layout(refined)
+    h = cfg.h
+    assert b.radial.h == pytest.approx(h / 2) and b.radial.radius(-1.0) == pytest.approx(-h / 2)
+    assert b.h_min == pytest.approx(h / 2) and b.h == a.h == h
+    from jaxpen.config import cfl_time_step
+    assert cfl_time_step(refined) == pytest.approx(cfl_time_step(plain) / 2)
+    assert b.dt <= cfl_time_step(refined) * (1 + 1e-12) < a.dt
+    near = b.particles[:, 0] < b.radial.r_fine
+    np.testing.assert_allclose(b.particle_area[near], (h / 2 / 2) * (h / 2))

@@ -38,16 +38,22 @@ class RadialGrading(eqx.Module):
         fine_radii: outer radius of the uniform region, in nose radii (>= 1 + 2 cells).
         growth: outer cell size over ``h`` (> 1; met as closely as a node on the wall allows).
         transition_cells: cells over which the size grows, >= 1.
+        refinement: the uniform radial cells are ``h / refinement`` (>= 1; the z cells stay
+            ``h``, and the step follows the smallest cell).
     """
 
     fine_radii: float = eqx.field(static=True, default=2.0, converter=float)
     growth: float = eqx.field(static=True, default=3.0, converter=float)
     transition_cells: int = eqx.field(static=True, default=4)
+    refinement: int = eqx.field(static=True, default=1)
 
     def problems(self, nose_radius: float, h: float, container_radius: float) -> list[str]:
         """What is wrong with this grading for a nose of ``nose_radius`` (m), nominal cell
         ``h`` (m) and ``container_radius`` (m), one line each."""
         out = []
+        if not (isinstance(self.refinement, (int, np.integer)) and self.refinement >= 1):
+            out.append(f"RadialGrading(refinement=...) must be a whole number >= 1 "
+                       f"(got {self.refinement!r})")
         if not (isinstance(self.transition_cells, (int, np.integer))
                 and self.transition_cells >= 1):
             out.append(f"RadialGrading(transition_cells=...) must be a whole number >= 1 "
@@ -68,10 +74,12 @@ class RadialGrading(eqx.Module):
         return out
 
     def radial_map(self, h: float, nose_radius: float, container_radius: float) -> RadialMap:
-        """The static map for nominal cell ``h``, m: the whole number of outer cells (zero or
+        """The static map for nominal cell ``h`` (the z cell), m: the whole number of outer cells (zero or
         more) whose growth comes closest to :attr:`growth`, with the growth exponent solved so
         that the wall is a node.  Raises ``ValueError`` when the container leaves no room for
         the uniform and the growing cells."""
+        h = h / self.refinement  # the uniform radial cells
+        growth = self.growth * self.refinement  # outer cells over those
         n_fine = int(round(self.fine_radii * nose_radius / h))
         m = int(self.transition_cells)
         r_fine = n_fine * h
@@ -92,8 +100,8 @@ class RadialGrading(eqx.Module):
             return 0.5 * (lo + hi)
 
         # the whole number of outer cells whose growth comes closest to the one asked for
-        beta0 = math.log(self.growth) / m
-        estimate = (container_radius - transition_end(beta0)) / (self.growth * h)
+        beta0 = math.log(growth) / m
+        estimate = (container_radius - transition_end(beta0)) / (growth * h)
         candidates = [n for n in {max(0, math.floor(estimate)), max(0, math.floor(estimate)) + 1}
                       if wall(0.0, n) <= container_radius * (1 + 1e-12)]
         if not candidates:
@@ -101,7 +109,7 @@ class RadialGrading(eqx.Module):
                 f"container_radius {container_radius:g} m leaves no room for fine_radii "
                 f"{self.fine_radii:g} R and {m} growing cells; widen the container, lower "
                 "fine_radii or transition_cells, or use radial_grading=None")
-        n_outer = min(candidates, key=lambda n: abs(solve(n) * m - math.log(self.growth)))
+        n_outer = min(candidates, key=lambda n: abs(solve(n) * m - math.log(growth)))
         beta = solve(n_outer)
         if beta * m < 1e-3:
             raise ValueError(f"the container fits uniform cells of {h:g} m: the grading would "
@@ -112,7 +120,7 @@ class RadialGrading(eqx.Module):
 class RadialMap(NamedTuple):
     """The static map ``r(ξ)`` of a :class:`RadialGrading` (see the module docstring)."""
 
-    h: float  # nominal (smallest) cell, m
+    h: float  # the uniform (smallest) radial cell, m
     n_fine: int  # uniform cells from the axis
     cells: int  # growing cells
     beta: float  # growth exponent per cell

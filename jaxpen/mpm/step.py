@@ -248,7 +248,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         C_new = P.C
     x_new = P.x + dt * v_pic
     r_max = lay.wall_radius
-    x_new = jnp.stack([jnp.clip(x_new[:, 0], 0.05 * h / config.particles_per_cell, r_max),
+    x_new = jnp.stack([jnp.clip(x_new[:, 0], 0.05 * lay.h_min / config.particles_per_cell, r_max),
                        jnp.clip(x_new[:, 1], lay.z_lo, lay.z_lo + lay.n_z * h)], axis=-1)
 
     # --- soil update -----------------------------------------------------------------------
@@ -263,12 +263,12 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     s_new = params.deviator_update(P.s, L, hoop, dt, p=p_new)
     c = safe_sqrt(slope + 4.0 * params.G / (3.0 * rho))
     compress = tr_d < 0
-    # the viscosity's length: the particle's cell (graded: its larger, radial, size)
-    h_q = h if lay.radial is None else st["spacing"]
+    # the viscosity's length: the particle's cell (graded: its larger size)
+    h_q = h if lay.radial is None else jnp.maximum(st["spacing"], h)
     q = jnp.where(compress, rho * h_q * (config.viscosity_linear * c * (-tr_d)
                                          + config.viscosity_quadratic * h_q * tr_d**2), 0.0)
     speed = jax.lax.stop_gradient(c + safe_sqrt(jnp.sum(v_new**2, axis=-1)))
-    cfl = jnp.max(speed) * dt / h
+    cfl = jnp.max(speed) * dt / lay.h_min
 
     particles = eqx.tree_at(
         lambda t: (t.x, t.v, t.C, t.rho, t.history, t.s, t.p), P,
