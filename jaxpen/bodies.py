@@ -13,9 +13,11 @@ and are differentiable in ``r`` and ``zeta`` (the body position is traced in fre
 from __future__ import annotations
 
 import abc
+import functools
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -74,11 +76,19 @@ def _polyline_sdf_normal(r, zeta, pts_r, pts_z, inside):
     return sign * dist, n_r, n_z
 
 
+# One compiled program per nose and shape: called eagerly (or under an unjitted grad or vmap)
+# op by op, the distance would dispatch and compile each of its operations.
+@functools.partial(jax.jit, static_argnums=0)
+def _sdf_and_normal(nose, r, zeta):
+    return nose._sdf_and_normal(r, zeta)
+
+
 class AbstractNose(eqx.Module):
     """A nose shape: the head of a semi-infinite cylinder of radius ``radius``.
 
     Subclasses are final and provide ``radius``, ``length``, ``radius_at`` and
-    ``sdf_and_normal``.
+    ``_sdf_and_normal`` (what :meth:`sdf_and_normal` returns, traced; it runs as one compiled
+    program per nose and shape, not an eager dispatch per operation).
     """
 
     radius: eqx.AbstractVar[float]
@@ -92,9 +102,14 @@ class AbstractNose(eqx.Module):
     def radius_at(self, x):
         """Cross-section radius (m) at axial distance ``x >= 0`` (m) behind the tip."""
 
-    @abc.abstractmethod
     def sdf_and_normal(self, r, zeta):
         """``(phi, n_r, n_z)``: signed distance (m, negative inside) and outward unit normal."""
+        r, zeta = jnp.broadcast_arrays(_floating(r), _floating(zeta))
+        return _sdf_and_normal(self, r, zeta)
+
+    @abc.abstractmethod
+    def _sdf_and_normal(self, r, zeta):
+        """:meth:`sdf_and_normal` for broadcast floating arrays ``r``, ``zeta``, m."""
 
     def sdf(self, r, zeta):
         """Signed distance (m) from ``(r, zeta)`` to the body surface, negative inside."""
@@ -134,8 +149,7 @@ class _PolylineNose(AbstractNose):
     def _vertices(self) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def sdf_and_normal(self, r, zeta):
-        r, zeta = jnp.broadcast_arrays(_floating(r), _floating(zeta))
+    def _sdf_and_normal(self, r, zeta):
         pr, pz = self._vertices()
         pr = np.append(pr, self.radius)
         pz = np.append(pz, -(self.length + _TAIL_RADII * self.radius))
@@ -213,9 +227,8 @@ class Hemisphere(AbstractNose):
         x = jnp.clip(_floating(x), 0.0, self.radius)
         return _safe_sqrt(x * (2 * self.radius - x))
 
-    def sdf_and_normal(self, r, zeta):
+    def _sdf_and_normal(self, r, zeta):
         R = self.radius
-        r, zeta = jnp.broadcast_arrays(_floating(r), _floating(zeta))
         head = zeta > -R
         dzc = zeta + R
         d = _safe_sqrt(r**2 + dzc**2)

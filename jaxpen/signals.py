@@ -24,6 +24,8 @@ Functions:
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -74,8 +76,13 @@ def filtered(result, width: ArrayLike = DEFAULT_FILTER_WIDTH) -> Float[Array, " 
         Filtered force, N, shape ``(n_out,)``.  Cost and memory are O(n_out²): fine for the
         few thousand output samples of a run.
     """
-    t = jnp.asarray(result.t)
-    f = jnp.asarray(result.force)
+    return _gaussian_filter(jnp.asarray(result.t), jnp.asarray(result.force), width)
+
+
+# Each signal is one compiled program per shape: called eagerly (or under an unjitted grad or
+# vmap) op by op, it would dispatch and compile each of its operations.
+@jax.jit
+def _gaussian_filter(t, f, width):
     d = (t[:, None] - t[None, :]) / width
     w = jnp.exp(-0.5 * d * d)
     n = t.shape[-1]
@@ -114,13 +121,16 @@ def peak_force(result, width: ArrayLike = DEFAULT_FILTER_WIDTH,
     Returns:
         Peak force, N (scalar).
     """
-    ff = filtered(result, width)
-    end = getattr(result, "test_end", None)
+    return _peak(filtered(result, width), jnp.asarray(result.t),
+                 getattr(result, "test_end", None), temperature, hard)
+
+
+@functools.partial(jax.jit, static_argnames="hard")
+def _peak(ff, t, end, temperature, hard):
     if end is not None:
         # A run that steps at its soil's own step records past the test's end by as much as
         # its static step count overruns (Result.test_end): the peak is sought before the end,
         # with an edge of a quarter sample so that it stays continuous as the samples move.
-        t = jnp.asarray(result.t)
         spacing = t[..., 1:2] - t[..., 0:1]
         ff = ff * jax.nn.sigmoid((end - t) / (0.25 * spacing))
     if hard:
@@ -142,10 +152,13 @@ def default_window(result):
     short that only a quarter diameter is left.  Such a clipped window still mixes in the
     transient: give runs enough duration (``L + 2D`` of travel) for a true quasi-steady value.
     """
-    nose = result.nose
-    diameter = 2.0 * nose.radius
-    length = nose.length
-    d_max = jnp.max(jnp.asarray(result.depth))
+    return _default_window(jnp.asarray(result.depth), result.nose.length,
+                           2.0 * result.nose.radius)
+
+
+@jax.jit
+def _default_window(depth, length, diameter):
+    d_max = jnp.max(depth)
     d1 = jnp.minimum(length + 2.0 * diameter, d_max)
     d0 = jnp.minimum(length + diameter, d1 - diameter)
     d0 = jnp.maximum(d0, jnp.minimum(length, d1 - 0.25 * diameter))
@@ -169,11 +182,15 @@ def window_mean(result, values: ArrayLike, window=None, edge: ArrayLike | None =
         edge: sigmoid edge width, m; default 2 % of the nose diameter (sharp enough that a
             peak half a diameter outside the window leaks in by < 1e-8 of its height).
     """
-    depth = jnp.asarray(result.depth)
     d0, d1 = default_window(result) if window is None else window
     e = 0.02 * 2.0 * result.nose.radius if edge is None else edge
+    return _window_mean(jnp.asarray(result.depth), jnp.asarray(values), d0, d1, e)
+
+
+@jax.jit
+def _window_mean(depth, values, d0, d1, e):
     w = jax.nn.sigmoid((depth - d0) / e) * jax.nn.sigmoid((d1 - depth) / e)
-    return jnp.sum(w * jnp.asarray(values)) / jnp.sum(w)
+    return jnp.sum(w * values) / jnp.sum(w)
 
 
 def quasi_steady_force(result, window=None, width: ArrayLike = DEFAULT_FILTER_WIDTH

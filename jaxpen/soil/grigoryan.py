@@ -25,6 +25,7 @@ model runs for every material point at every time step.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, ClassVar
 
@@ -412,6 +413,7 @@ def _bezier(rho, params):
     return p, slope
 
 
+@jax.jit  # one program per shape: eagerly, op by op, each operation would compile apart
 def _loading(rho, params):
     rho = jnp.asarray(rho)
     eps = _strain(rho, params)
@@ -510,6 +512,7 @@ def _branch(rho, history: SandHistory, p_load, s_load, params, unloading):
     return jnp.where(loading, p_load, p_un), jnp.where(loading, s_load, s_un)
 
 
+@functools.partial(jax.jit, static_argnames="unloading")
 def _pressure_and_slope(rho, rho_max, params, unloading):
     rho = jnp.asarray(rho)
     rho_max = jnp.maximum(jnp.asarray(rho_max), params.rho0)
