@@ -104,7 +104,7 @@ def _options(args):
     """The configuration fields every series of a run shares: contact, transfer, precision."""
     return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype,
             "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
-            "radial_grading": args.radial_grading}
+            "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -190,7 +190,9 @@ def piston_history(args):
     print(f"\nwide piston, 276 m/s, {args.transfer!r}: face stress against exact σ (%), "
           "5 µs running means")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
-    out, volume = {}, {}
+    out, volume, profile = {}, {}, {}
+    exact = analytic.piston_shock(276.0, PARAMS)
+    u, shock_speed = float(exact.particle_velocity), float(exact.shock_speed)
     runs = [(c, cfl) for c in args.resolutions for cfl in (args.cfls or [None])]
     for c, cfl in runs:
         *_, piston = _cases(c, {**_options(args), **({} if cfl is None else {"cfl": cfl})})
@@ -212,11 +214,26 @@ def piston_history(args):
             float(np.sum(np.asarray(snap.mass) / np.asarray(snap.density[k]))
                   / (0.5 * R**2 * (piston.soil_depth - depth[sample(1e6 * ts)]))
                   - 1.0) * 100 for k, ts in enumerate(np.asarray(snap.t))]
+        # the shocked soil at the last snapshot, from 4 cells below the face to 6 behind the
+        # exact front: its axial velocity by quarter of the radius against the piston's
+        # (exact: uniform, u)
+        h = R / (c if isinstance(c, int) else int(str(c).split(",")[0]))
+        z, r_p = np.asarray(snap.z[-1]), np.asarray(snap.r[-1])
+        v_z = np.asarray(snap.velocity[-1])[:, 1]
+        face = depth[sample(1e6 * float(snap.t[-1]))]
+        bulk = (z > face + 4 * h) & (z < shock_speed * float(snap.t[-1]) - 6 * h)
+        profile[str(c)] = [100 * (float(v_z[bulk & (r_p >= a) & (r_p < a + R / 4)].mean())
+                                  / u - 1) for a in (0.0, 0.25 * R, 0.5 * R, 0.75 * R)]
     print("\nthe particles' volume against the soil's geometric volume (%)")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
     for c, row in volume.items():
         print(f"| {c} | " + " | ".join(f"{v:+.3f}" for v in row) + " |")
-    return {"face_stress": out, "volume": volume}
+    print(f"\nthe shocked soil's axial velocity at {times[-1]} µs (4 cells below the face to 6 "
+          "behind the exact front) against the piston's (%), by radius")
+    print("| cells/R | r < R/4 | R/4-R/2 | R/2-3R/4 | 3R/4-R (wall) |\n|---|---|---|---|---|")
+    for c, row in profile.items():
+        print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
+    return {"face_stress": out, "volume": volume, "velocity_by_radius": profile}
 
 
 def step_study(args):
@@ -400,6 +417,8 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--body-cut", type=float, metavar="RAMP",
                     help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
+    ap.add_argument("--particles-per-cell", type=int, default=2,
+                    help="material points per cell along each axis (default 2)")
     ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS[,REFINE]",
                     help="jaxpen.RadialGrading(FINE nose radii of uniform cells of h / REFINE, "
                          "outer cells GROWTH x h, grown over CELLS cells); the piston stays "
@@ -423,7 +442,8 @@ def main():
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}, "
-          f"radial grading {args.radial_grading!r}", flush=True)
+          f"radial grading {args.radial_grading!r}, {args.particles_per_cell} particles per "
+          "cell and axis", flush=True)
     if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:
