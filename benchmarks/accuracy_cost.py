@@ -41,8 +41,15 @@ def main():
     ap.add_argument("--reference", help="the file whose Richardson values are the converged "
                                         "values (default: the first run)")
     ap.add_argument("--out", default="accuracy_per_cost.png")
+    ap.add_argument("--labels", help="the runs' names in the figure, separated by ';' "
+                                     "(default: each file's own label)")
     args = ap.parse_args()
     runs = [load(p) for p in args.runs]
+    if args.labels:
+        names = args.labels.split(";")
+        if len(names) != len(runs):
+            ap.error(f"--labels names {len(names)} runs, but {len(runs)} files are given")
+        runs = [(name, data) for name, (_, data) in zip(names, runs)]
     _, ref = load(args.reference) if args.reference else runs[0]
     fig, axes = plt.subplots(1, len(SERIES), figsize=(4 * len(SERIES), 3.6), sharey=True)
     print("| run | cells/R | run CPU s (4 cases) | " + " | ".join(l for _, l in SERIES) + " |")
@@ -67,9 +74,11 @@ def main():
         ax.axhline(5, color="0.7", lw=0.8, ls=":")
         ax.grid(True, which="both", lw=0.3)
     axes[0].set_ylabel("|error| against the converged value, %")
-    axes[0].legend(fontsize=8)
+    handles, names = axes[0].get_legend_handles_labels()
+    rows = -(-len(names) // 4)  # the legend under the panels, four runs a row
+    fig.legend(handles, names, loc="lower center", ncol=min(4, len(names)), fontsize=8)
     fig.suptitle("error against cost (labels: cells per radius)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 * rows + 0.02, 1, 1))
     fig.savefig(args.out, dpi=120)
     print(f"\nfigure: {args.out}")
 
