@@ -184,19 +184,19 @@ SERIES = [("flat_qs", "flat 276 m/s, quasi-steady (kN)"),
 
 def piston_history(args):
     """The wide piston's face stress against time (5-sample running means), 40 µs."""
-    sigma = float(analytic.piston_shock(276.0, PARAMS).stress)
+    exact = analytic.piston_shock(276.0, PARAMS)
+    sigma, u = float(exact.stress), float(exact.particle_velocity)
+    shock_speed = float(exact.shock_speed)
     S = np.pi * R**2
     times = (10, 15, 20, 25, 30, 35)
     print(f"\nwide piston, 276 m/s, {args.transfer!r}: face stress against exact σ (%), "
           "5 µs running means")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
     out, volume, profile = {}, {}, {}
-    exact = analytic.piston_shock(276.0, PARAMS)
-    u, shock_speed = float(exact.particle_velocity), float(exact.shock_speed)
     runs = [(c, cfl) for c in args.resolutions for cfl in (args.cfls or [None])]
-    for c, cfl in runs:
-        *_, piston = _cases(c, {**_options(args), **({} if cfl is None else {"cfl": cfl})})
-        c = c if cfl is None else f"{c}, cfl {cfl:g}"
+    for cells, cfl in runs:
+        *_, piston = _cases(cells, {**_options(args), **({} if cfl is None else {"cfl": cfl})})
+        c = cells if cfl is None else f"{cells}, cfl {cfl:g}"
         piston = dataclasses.replace(piston, duration=40e-6, outputs=jaxpen.Outputs(
             snapshot_times=tuple(1e-6 * x for x in times)))
         res, *_ = _run(piston, 276.0)
@@ -217,7 +217,7 @@ def piston_history(args):
         # the shocked soil at the last snapshot, from 4 cells below the face to 6 behind the
         # exact front: its axial velocity by quarter of the radius against the piston's
         # (exact: uniform, u)
-        h = R / (c if isinstance(c, int) else int(str(c).split(",")[0]))
+        h = piston.h
         z, r_p = np.asarray(snap.z[-1]), np.asarray(snap.r[-1])
         v_z = np.asarray(snap.velocity[-1])[:, 1]
         face = depth[sample(1e6 * float(snap.t[-1]))]

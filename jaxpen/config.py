@@ -179,8 +179,9 @@ class Layout(NamedTuple):
 
     @property
     def h_min(self) -> float:
-        """The smallest cell size, m (the step's)."""
-        return self.h if self.radial is None else min(self.h, self.radial.h)
+        """The smallest cell size, m (the step's): a graded grid's uniform radial cells are
+        ``h / refinement``, never larger than ``h``."""
+        return self.h if self.radial is None else self.radial.h
 
     @property
     def wall_radius(self) -> float:
@@ -366,18 +367,18 @@ def config_problems(config, velocity=None) -> list[str]:
                         f"FMPM(order=3)), got {config.transfer!r}")
     else:
         problems.extend(config.transfer.problems())
-    if config.body_cut is not None:
-        if not isinstance(config.body_cut, BodyCut):
-            problems.append(f"body_cut must be None or jaxpen.BodyCut(ramp=...), got "
-                            f"{config.body_cut!r}")
+    # the optional parts: None, or one of their class with its own checks
+    for name, kind, example, context in (
+            ("body_cut", BodyCut, "BodyCut(ramp=...)", ()),
+            ("radial_grading", RadialGrading, "RadialGrading(...)",
+             (R, h, config.container_radius))):
+        part = getattr(config, name)
+        if part is None:
+            continue
+        if not isinstance(part, kind):
+            problems.append(f"{name} must be None or jaxpen.{example}, got {part!r}")
         else:
-            problems.extend(config.body_cut.problems())
-    if config.radial_grading is not None:
-        if not isinstance(config.radial_grading, RadialGrading):
-            problems.append(f"radial_grading must be None or jaxpen.RadialGrading(...), got "
-                            f"{config.radial_grading!r}")
-        else:
-            problems.extend(config.radial_grading.problems(R, h, config.container_radius))
+            problems.extend(part.problems(*context))
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
     if not isinstance(config.contact, AbstractContact):

@@ -117,6 +117,11 @@ class RadialGrading(eqx.Module):
         return RadialMap(h=h, n_fine=n_fine, cells=m, beta=beta, n_r=n_fine + m + n_outer)
 
 
+def _array_module(x):
+    """NumPy for NumPy arrays and Python numbers (the static layout), else JAX."""
+    return np if isinstance(x, (np.ndarray, float, int)) else jnp
+
+
 class RadialMap(NamedTuple):
     """The static map ``r(ξ)`` of a :class:`RadialGrading` (see the module docstring)."""
 
@@ -142,7 +147,7 @@ class RadialMap(NamedTuple):
 
     def radius(self, xi):
         """``r(ξ)``, m, for logical coordinates ``xi`` (NumPy or JAX arrays, any shape)."""
-        xp = np if isinstance(xi, (np.ndarray, float, int)) else jnp
+        xp = _array_module(xi)
         s = xp.clip(xi - self.n_fine, 0.0, self.cells)
         grown = self.h * xp.expm1(self.beta * s) / self.beta
         outer = self.outer_spacing * xp.maximum(xi - self.n_fine - self.cells, 0.0)
@@ -157,6 +162,6 @@ class RadialMap(NamedTuple):
 
     def spacing(self, xi):
         """Cell size ``dr/dξ`` at ``xi``, m (NumPy or JAX arrays)."""
-        xp = np if isinstance(xi, (np.ndarray, float, int)) else jnp
+        xp = _array_module(xi)
         s = xp.clip(xi - self.n_fine, 0.0, self.cells)
         return self.h * xp.exp(self.beta * s)

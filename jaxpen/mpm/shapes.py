@@ -45,7 +45,7 @@ def stencil(x: Float[Array, "N 2"], lay: Layout):
         spacing = lay.radial.spacing(xi)
         dwr = dwr / spacing[:, None]
         # node radii from a table of the rows i = -1 .. n_r + 1 (a gather, not three maps)
-        table = jnp.asarray(lay.radial.radius(np.arange(-1.0, lay.n_r + 2.0)), x.dtype)
+        table = jnp.asarray(lay.node_radius(np.arange(-1.0, lay.n_r + 2.0)), x.dtype)
         dxr = table[br.astype(jnp.int32)[:, None] + 1 + jnp.arange(3)] - x[:, :1]
         # offsets from the nodes' weighted centre (on uniform nodes the particle itself), and
         # the radial inertia about it (uniform: h²/4)
