@@ -410,8 +410,9 @@ def main():
                     type=lambda s: [int(x) for x in s.split(",")])
     ap.add_argument("--contact", default="penalty", choices=sorted(CONTACTS))
     ap.add_argument("--budget", action="store_true", help="switch one error source at a time")
-    ap.add_argument("--transfer", default=jaxpen.APIC(), type=parse_transfer,
-                    help="particle-grid transfer: apic (default), pic, flip:F, fmpm:K, afmpm:K")
+    ap.add_argument("--transfer", default=jaxpen.SimConfig().transfer, type=parse_transfer,
+                    help="particle-grid transfer: apic, pic, flip:F, fmpm:K, afmpm:K (default "
+                         "SimConfig's, afmpm:6)")
     ap.add_argument("--cfls", type=lambda s: [float(x) for x in s.split(",")],
                     help="step study: these cfl values at each resolution")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])

@@ -3,15 +3,15 @@
 The study of ``benchmarks/README.md`` ("The time step"), in four parts:
 
 * ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
-  (``calibrate.MPMModel``, with the sharp flat edge), at three steps, with one part of the
-  scheme switched at a time: contact (fixed spring frequency, node band), artificial
-  viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no strength or shear
-  modulus, no hysteresis).  What grows
-  with the number of steps is the particle–grid transfer's smoothing.
+  (``calibrate.MPMModel``, with the sharp flat edge) with APIC on the uniform grid, at three
+  steps, with one part of the scheme switched at a time: contact (fixed spring frequency, node
+  band), artificial viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no
+  strength or shear modulus, no hysteresis).  What grows with the number of steps is the
+  particle–grid transfer's smoothing.
 * ``transfers``: the same case at cfl 0.5 and 0.1 with each particle-grid transfer
   (``SimConfig(transfer=...)``): which of them removes the dependence on the step.
 * ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).
-* ``cfl``: the largest CFL number a flat nose at 400 m/s reaches, as a multiple of the step's
+* ``cfl``: the largest CFL number a flat nose at 400 m/s reaches (the calibration model as it is), as a multiple of the step's
   ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
   piston shock) does not hold, and by how much.
 * ``early``: the first 16 µs of the flat nose at 200 m/s at 4-16 cells per radius: when the
@@ -61,8 +61,14 @@ def _run(cfg, params, velocity):
                      jnp.zeros((), jnp.int32), False)
 
 
+#: the configuration the parts' study of the step was made with, on which it found the
+#: transfer's dissipation: APIC on the uniform grid (the calibration model's default is
+#: SimConfig's step-independent transfer on the graded grid; ``cfl`` studies that one).
+APIC_UNIFORM = dict(transfer=jaxpen.APIC(), radial_grading=None)
+
+
 def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
-    # the sharp flat edge the study was made with (the model's default now rounds it)
+    # the sharp flat edge the study was made with (the model's default rounds it)
     model = calibrate.MPMModel(resolution=resolution, dtype="float32", flat_edge_fillet=0.0)
     cfg = model.config(nose, 30.0 if nose == "cone" else 0.0, R, np.array([velocity]),
                        wave_speed=model.wave_speed_level(velocity, params))
@@ -103,7 +109,7 @@ def part_parts():
                 kw["contact"] = jaxpen.ParticlePenalty(stiffness=0.5 * dt / 250e-9)
             else:
                 kw.update(overrides)
-            cfg, width = _model_config(4, "flat", 200.0, **kw)
+            cfg, width = _model_config(4, "flat", 200.0, **{**APIC_UNIFORM, **kw})
             peak, qs, _ = _forces(cfg, params, 200.0, width)
             cells.append(f"{layout(cfg).dt * 1e9:5.0f} ns: {peak:6.1f} / {qs:6.1f}")
         print(f"  {label:38s} " + "   ".join(cells), flush=True)
@@ -112,7 +118,8 @@ def part_parts():
 def part_long():
     print("\nthe same at longer steps (output interval 3 µs): step, peak, quasi-steady, max CFL")
     for k in (9, 6, 5, 4):
-        cfg, width = _model_config(4, "flat", 200.0, dt=3e-6 / k, output_interval=3e-6, cfl=1.0)
+        cfg, width = _model_config(4, "flat", 200.0, dt=3e-6 / k, output_interval=3e-6, cfl=1.0,
+                                   **APIC_UNIFORM)
         peak, qs, cfl = _forces(cfg, PAPER, 200.0, width)
         print(f"  {3e-6 / k * 1e9:5.0f} ns   {peak:6.1f} kN   {qs:6.1f} kN   {cfl:.2f}", flush=True)
 
@@ -139,7 +146,7 @@ def part_early():
     for n in (4, 7, 10, 16):
         cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=n, duration=16e-6,
                                output_interval=0.25e-6, soil_depth=0.03, container_radius=0.03,
-                               max_velocity=200.0, dtype="float32")
+                               max_velocity=200.0, dtype="float32", transfer=jaxpen.APIC())
         res = _run(cfg, PAPER, 200.0)
         t, f = np.asarray(res.t), np.asarray(res.force) / force_1d
         ff = np.asarray(signals.filtered(res, signals.DEFAULT_FILTER_WIDTH)) / force_1d
@@ -162,7 +169,7 @@ def part_transfers():
         rows = []
         for cfl in (0.5, 0.1):
             cfg, width = _model_config(4, "flat", 200.0, transfer=transfer, cfl=cfl,
-                                       soil_time_step=False)
+                                       soil_time_step=False, radial_grading=None)
             rows.append(_forces(cfg, PAPER, 200.0, width))
         (p1, q1, _), (p2, q2, _) = rows
         print(f"| {label} | {p1:.1f} / {q1:.1f} | {p2:.1f} / {q2:.1f} | "

@@ -22,7 +22,7 @@ from .bodies import AbstractNose, FlatNose
 from .drives import AbstractDrive, ConstantVelocity
 from .mpm.contact import AbstractContact, ParticlePenalty
 from .mpm.grid import RadialGrading, RadialMap
-from .mpm.transfer_schemes import APIC, AbstractTransfer, BodyCut
+from .mpm.transfer_schemes import FMPM, AbstractTransfer, BodyCut
 from .rod import MeasuringRod
 
 __all__ = ["SimConfig", "Outputs"]
@@ -79,8 +79,8 @@ class SimConfig(eqx.Module):
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
             ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only.
         contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
-        transfer: an :class:`~jaxpen.AbstractTransfer` (default :class:`~jaxpen.APIC`;
-            :class:`~jaxpen.PICFLIP`, :class:`~jaxpen.FMPM`).
+        transfer: an :class:`~jaxpen.AbstractTransfer` (default ``FMPM(6, affine=True)``,
+            whose forces do not depend on the step; :class:`~jaxpen.APIC`, ``PICFLIP``).
         body_cut, radial_grading: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off
             the body's nodes), a :class:`~jaxpen.RadialGrading` (cells growing toward the wall).
         volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
@@ -110,7 +110,7 @@ class SimConfig(eqx.Module):
     contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
     volumetric: str = eqx.field(static=True, default="cell")
     mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
-    transfer: AbstractTransfer = eqx.field(static=True, default=APIC())
+    transfer: AbstractTransfer = eqx.field(static=True, default=FMPM(6, affine=True))
     body_cut: BodyCut | None = eqx.field(static=True, default=None)
     radial_grading: RadialGrading | None = eqx.field(static=True, default=None)
     dtype: str = eqx.field(static=True, default="float64")

@@ -126,3 +126,20 @@ def test_refined_radial_cells_set_the_step():
     assert b.dt <= cfl_time_step(refined) * (1 + 1e-12) < a.dt
     near = b.particles[:, 0] < b.radial.r_fine
     np.testing.assert_allclose(b.particle_area[near], (h / 2 / 2) * (h / 2))
+
+
+def test_a_float32_graded_step_stays_float32():
+    """Each particle's own area on the graded grid is a float64 table: nothing built from it
+    may promote a float32 run (the scan's carry would change type)."""
+    from jaxpen.mpm.state import Dynamic, init_state
+    from jaxpen.mpm.step import step
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=4, container_radius=4 * R,
+                           soil_depth=6 * R, headroom=R, duration=2e-6,
+                           radial_grading=jaxpen.RadialGrading(), dtype="float32")
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    soil = jax.tree_util.tree_map(f32, jaxpen.SandParams())
+    state = init_state(cfg, soil, f32(200.0))
+    dynamic = Dynamic(params=soil, friction=f32(0.0), dt=f32(1e-7))
+    after = jax.eval_shape(lambda s: step(cfg, dynamic, s), state)
+    for leaf in jax.tree_util.tree_leaves((state, after)):
+        assert leaf.dtype != jnp.float64

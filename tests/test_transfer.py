@@ -221,13 +221,13 @@ def test_body_cut_weights_sum_to_one_and_keep_momentum():
 
 
 def test_body_cut_keeps_the_wide_piston_and_differentiates():
-    """With ``BodyCut`` the wide piston's face stress stays within 2 % of the exact shock's at
-    4 cells/R (APIC's affine offsets taken from the particle instead of the kept nodes' centre
+    """With ``BodyCut`` and APIC the wide piston's face stress stays within 2 % of the exact
+    shock's at 4 cells/R (APIC's affine offsets taken from the particle instead of the kept nodes' centre
     lost three quarters of it), and forward mode agrees with central differences."""
     R = 0.005
     cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=4,
                            soil_depth=0.02, headroom=0.004, duration=12e-6,
-                           body_cut=jaxpen.BodyCut())
+                           body_cut=jaxpen.BodyCut(), transfer=jaxpen.APIC())
     params = jaxpen.SandParams()
     sigma = float(jaxpen.analytic.piston_shock(276.0, params).stress)
 
@@ -244,3 +244,42 @@ def test_body_cut_keeps_the_wide_piston_and_differentiates():
     assert np.isfinite(float(tangent)) and abs(float(tangent) / fd - 1) < 1e-3, (tangent, fd)
     with pytest.raises(ValueError, match="ramp"):
         jaxpen.simulate(dataclasses.replace(cfg, body_cut=jaxpen.BodyCut(0.0)), params, 276.0)
+
+
+def test_the_stability_monitor_counts_only_particles_that_carry_stress():
+    """The CFL number is the grid's: compressed sand at rest reads its own sound speed; a
+    stress-free splash grain far below its initial density (no pressure, no strength) carries
+    no wave (sqrt(4G/3rho) would read km/s); one overshot particle raises its nodes' speed by
+    its share of their mass, not to its own."""
+    sand = jaxpen.SandParams()
+    cfg = dataclasses.replace(BOX, soil_time_step=False, dt=1e-7)
+    state = init_state(cfg, sand, 0.0)
+    drive = cfg.drive.init(jnp.asarray(0.0), jnp.asarray(-0.008))  # body clear of the soil
+    run = jax.jit(lambda s: step(cfg, Dynamic(params=sand, friction=jnp.asarray(0.0),
+                                             dt=jnp.asarray(1e-7)), s).cfl)
+
+    def at_density(rho):
+        particles = eqx.tree_at(lambda p: p.rho, state.particles,
+                                jnp.broadcast_to(rho, state.particles.rho.shape))
+        return float(run(eqx.tree_at(lambda s: (s.particles, s.drive), state,
+                                     (particles, drive))))
+
+    h = 0.01 / 8
+    elastic_shear = np.sqrt(4 * float(sand.G) / (3 * 5.0))  # 6.3 km/s at 5 kg/m³
+    assert elastic_shear * 1e-7 / h > 0.5  # what the elastic formula would have flagged
+    assert at_density(5.0) < 1e-3
+    # loaded sand (2000 kg/m³, on its loading curve): its bulk and shear waves, within the
+    # step's own change of density
+    p, slope, _ = sand.compress(jnp.asarray(2000.0), sand.initial_history(jnp.asarray(1760.0)))
+    assert float(p) > 0
+    c = np.sqrt(float(slope) + 4 * float(sand.G) / (3 * 2000.0))
+    np.testing.assert_allclose(at_density(2000.0), c * 1e-7 / h, rtol=0.02)
+    # one particle overshot to 2600 kg/m³ among them (as an impact leaves a few): its own
+    # sound speed is several times theirs, the grid's (that of its nodes' mass) a little more
+    x = state.particles.x
+    one = jnp.argmin(jnp.sum((x - jnp.asarray([0.015, 0.015])) ** 2, axis=-1))  # inside
+    _, slope_1, _ = sand.compress(jnp.asarray(2600.0), sand.initial_history(jnp.asarray(1760.0)))
+    c_1 = np.sqrt(float(slope_1) + 4 * float(sand.G) / (3 * 2600.0))
+    assert c_1 > 2 * c
+    grid = at_density(jnp.full_like(state.particles.rho, 2000.0).at[one].set(2600.0))
+    assert c * 1e-7 / h < grid < 0.5 * c_1 * 1e-7 / h

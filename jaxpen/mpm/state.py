@@ -73,7 +73,7 @@ def init_state(config: SimConfig, params: AbstractSoil, velocity) -> State:
     x = jnp.asarray(lay.particles, dtype)
     n = x.shape[0]
     rho0 = jnp.asarray(params.rho0, dtype)
-    mass = rho0 * lay.particle_area * x[:, 0]
+    mass = rho0 * jnp.asarray(lay.particle_area, dtype) * x[:, 0]  # graded: an array per particle
     zeros = jnp.zeros((n,), dtype)
     particles = Particles(
         x=x, v=jnp.zeros((n, 2), dtype), C=jnp.zeros((n, 2, 2), dtype), mass=mass,

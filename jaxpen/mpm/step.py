@@ -267,7 +267,22 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     h_q = h if lay.radial is None else jnp.maximum(st["spacing"], h)
     q = jnp.where(compress, rho * h_q * (config.viscosity_linear * c * (-tr_d)
                                          + config.viscosity_quadratic * h_q * tr_d**2), 0.0)
-    speed = jax.lax.stop_gradient(c + safe_sqrt(jnp.sum(v_new**2, axis=-1)))
+    # The stability monitor: the grid's CFL number.  The explicit update integrates the
+    # nodes, each with the mass and stiffness of the particles of its support (a 3 x 3-cell
+    # patch), so a node's wave speed is its particles' mass-weighted rms sound speed: a few
+    # particles an impact overshot toward the Hugoniot's singularity keep a relief modulus
+    # several times their neighbours' without making the grid unstable
+    # (benchmarks/README.md, "Particle-grid transfers").  A stress-free particle (no pressure,
+    # no strength: a splash grain far below its initial density, where sqrt(4G/3rho) would
+    # read km/s) carries no wave at all.
+    # Read back at the particles (a nearly empty node's own velocity means nothing).
+    carries = (p_new > 0) | (params.yield_shear_stress(p_new) > 0)
+    c2 = jnp.where(carries, c**2, 0.0)
+    ones = jnp.ones((1,), dtype)
+    c2_nodes = p2g(lay, base, (m * c2[:, None, None])[..., None], ones)
+    c_nodes = safe_sqrt(c2_nodes * inv_m.reshape(lay.rows, lay.cols, 1))
+    c_grid = jnp.sum(w * g2p(lay, base, c_nodes, ones)[..., 0], axis=(1, 2))
+    speed = jax.lax.stop_gradient(c_grid + safe_sqrt(jnp.sum(v_new**2, axis=-1)))
     cfl = jnp.max(speed) * dt / lay.h_min
 
     particles = eqx.tree_at(

@@ -126,9 +126,10 @@ class FMPM(AbstractTransfer):
     ``S⁺S`` also lies between 0 and the identity, so the same series applies: ``order=1`` is
     then APIC, and affine fields are kept exactly at every order.
 
-    Less dissipation has a price: a few splash particles may stretch to a few kg/m³ and the
-    soil at the axis build up pressure late in a fine run (``benchmarks/README.md``,
-    "Particle–grid transfers"), which is why APIC stays the default.
+    ``FMPM(6, affine=True)`` is :class:`~jaxpen.SimConfig`'s default: the lowest order whose
+    four convergence-study forces change by at most 3 % between cfl 0.5 and 0.1 at 6 cells per
+    radius, on the uniform and the graded grid (orders 4 and 5 move the flat peak by 4.8 and
+    3.5 %; ``benchmarks/README.md``, "Particle–grid transfers").
 
     Attributes:
         order: ``k >= 1``, the number of series terms; ``k - 1`` extra round trips per step.
