@@ -2,25 +2,39 @@
 
 Example::
 
-    jaxpen-calibrate calibrate/data/twin.csv --free M,n,A,B,G,alpha --model analytic \\
+    jaxpen-calibrate calibrate/data/twin_analytic.csv --free n,A,B,alpha --model analytic \\
         --out out/calib --optimizer lm --max-iter 50
     jaxpen-calibrate fig9_cone30_peak.csv --nose cone --half-angle 30 \\
         --quantity peak_force --uncertainty 10% --source "digitised, Fig. 9" --model analytic
+    jaxpen-calibrate my_tests.csv --model mpm --free n,A,alpha --out out/fit
 
-With ``--model mpm`` the fit is multi-fidelity (:mod:`calibrate.stages`): the analytic
-surrogate first, then the MPM solver at each ``--resolution`` in turn (e.g. ``4,6``), each
-stage from the previous answer; with two or more resolutions the table gives every constant's
-discretisation uncertainty (its shift between the two finest) beside its statistical error.
-With ``--extrapolate N`` (or ``inf``) the last stage fits the two finest resolutions
-Richardson-extrapolated to ``N`` cells per radius, and the discretisation uncertainty is how
-much the answer depends on the assumed order of convergence (``--order``, default 1).
-Every iteration prints its time and the time left; ``--resume`` continues across stages.
+With ``--model mpm`` the fit is a chain of stages, each from the previous answer, built by
+:func:`calibrate.stages.mpm_chain` as for ``make demo``: the analytic surrogate (30 iterations,
+where it can predict with the soil), then the MPM solver, its runs in float32 (``--dtype``; the
+fit itself is float64).  By default the solver runs at 4 and 7 cells per radius
+(``--resolution``) and the working stage fits the two finest resolutions Richardson-extrapolated
+to the continuum (``--extrapolate inf``; ``--extrapolate N``: to N cells per radius, the
+resolution synthetic data were made at), assuming order ``--order`` (default 1), from a Jacobian
+by forward differences of its coarser resolution at its start, then Broyden-updated; resolutions
+coarser than those two are fitted before it.  ``--no-extrapolate`` fits every resolution in
+turn, the finest last, from one ``jacfwd`` at the coarsest, then Broyden-updated.
+``--jacobian`` gives every MPM stage one kind instead; with ``--optimizer adam`` or ``lbfgs``
+every stage takes the gradient.  The table gives every constant's
+statistical error and its discretisation uncertainty (extrapolated: how much the answer depends
+on the assumed order; otherwise the shift between the two finest resolutions).  ``--max-iter``
+is the MPM stages' iterations in all, split over them in proportion to their default budgets (5
+for the extrapolated stage, 4 for each coarser one, 3 for the finest of a plain chain: by
+default 5); the surrogate's are extra.  Every iteration prints its time and the time left;
+``--resume`` continues across stages.
+
+Before the first run the command prints the estimated cost of the MPM stages, in solver runs
+and minutes on a 2-core CPU (compilation excluded), and refuses a fit estimated over
+``--time-budget`` (minutes, default 60) or over the memory budget unless ``--force``.
 
 Bad input (unreadable file, bad rows, unknown or repeated constants, an option given twice,
 an option that does not apply to the model, an output folder that cannot be written, a state
-of another fit or a corrupted one) prints one line per problem to stderr and exits with status
-2; nothing is fitted.  With ``--model mpm`` the cost of one Jacobian evaluation is printed, and
-a fit over the memory budget is refused unless ``--force``.
+of another fit or a corrupted one, a fit over a budget) prints one line per problem to stderr
+and exits with status 2; nothing is fitted.
 """
 
 from __future__ import annotations
@@ -32,10 +46,15 @@ from jaxpen import validation
 from jaxpen.observables import OBSERVABLES
 from jaxpen.problems import NOSES
 
+from .stages import (COARSE_BUDGET, FINEST_BUDGET, MPM_RESOLUTIONS, SURROGATE_BUDGET,
+                     WORKING_BUDGET)
+
 __all__ = ["main", "parse_args"]
 
-#: MPM cells per radius of the stages when ``--resolution`` is not given
-DEFAULT_RESOLUTIONS = (4, 6)
+#: minutes the MPM stages of a fit may be estimated to take without ``--force``
+DEFAULT_TIME_BUDGET = 60.0
+#: iterations of a fit with another model when ``--max-iter`` is not given
+DEFAULT_MAX_ITER = 50
 
 
 def _parser():
@@ -56,37 +75,59 @@ def _parser():
                         "sand); a tabulated soil fits with --model mpm or piston")
     p.add_argument("--model", default="analytic", choices=("mpm", "analytic", "piston"),
                    help="forward model (default analytic: seconds; mpm: the full solver)")
+    res = ",".join(map(str, MPM_RESOLUTIONS))
     p.add_argument("--resolution", type=_resolutions,
-                   help="MPM cells per nose radius, one value or several coarse to fine, e.g. "
-                        "4,6 (model mpm only; default 4,6)")
+                   help="MPM cells per nose radius, one value or several coarse to fine "
+                        f"(model mpm only; default {res})")
     p.add_argument("--extrapolate", metavar="N|inf", type=_target,
-                   help="fit the two finest --resolution runs Richardson-extrapolated to N "
-                        "cells per radius (inf: the continuum, for measurements; the "
-                        "resolution synthetic data were made at, for a twin experiment) "
-                        "instead of the finest alone (model mpm only)")
+                   help="the working stage fits the two finest --resolution runs "
+                        "Richardson-extrapolated to N cells per radius, after any coarser "
+                        "resolutions: inf, the continuum, for measurements (default inf); N, "
+                        "the resolution synthetic data were made at, for a twin experiment "
+                        "(model mpm only)")
+    p.add_argument("--no-extrapolate", action="store_true",
+                   help="fit every --resolution in turn and the finest alone last, instead of "
+                        "extrapolating (model mpm only)")
     p.add_argument("--order", type=num(0, 10, lo_open=True),
-                   help="assumed order of convergence of --extrapolate (default 1)")
+                   help="assumed order of convergence of the extrapolation (model mpm "
+                        "only; default 1)")
     p.add_argument("--jacobian", choices=("exact", "broyden", "difference"),
-                   help="MPM stages: jacfwd at every accepted point (exact, default), or one at "
-                        "the start / inherited from the coarser stage and Broyden-updated "
+                   help="every MPM stage: jacfwd at every accepted point (exact: an iteration "
+                        "costs 1 + (number of free constants) forward runs), or one at the "
+                        "start / inherited from the coarser stage and Broyden-updated "
                         "(broyden: an iteration costs one forward run; approximate standard "
-                        "errors), or Broyden-updated from forward differences at each stage's "
-                        "start (difference: one forward run per constant) (model mpm only)")
+                        "errors), or Broyden-updated from forward differences of the stage's "
+                        "model at its start (difference: one forward run per constant); "
+                        "default: differences of the coarser resolution at the extrapolated "
+                        "stage's start, one jacfwd at the first other stage, and Broyden "
+                        "updates (model mpm only)")
     p.add_argument("--max-duration", type=num(0, 0.01, lo_open=True, unit="s"),
                    help="MPM: longest simulated time per test, s (model mpm only; default 4e-4)")
     p.add_argument("--dtype", choices=("float64", "float32"),
-                   help="MPM: precision of the solver runs (default float64; float32 is 1.5 x "
-                        "faster, predictions within 4e-4; the fit stays float64) (model mpm "
+                   help="MPM: precision of the solver runs (default float32: 1.5 x faster than "
+                        "float64, predictions within 4e-4; the fit stays float64) (model mpm "
                         "only)")
+    p.add_argument("--time-budget", metavar="MINUTES", type=num(0, None, lo_open=True,
+                                                                unit="min"),
+                   help="MPM: the longest the MPM stages may be estimated to take, minutes "
+                        "on a 2-core CPU, compilation excluded; a longer fit is refused "
+                        f"unless --force (model mpm only; default {DEFAULT_TIME_BUDGET:g})")
     p.add_argument("--force", action="store_true",
                    help="MPM: fit even above the memory budget "
-                        f"({validation.MEMORY_BUDGET / 2**30:g} GiB)")
+                        f"({validation.MEMORY_BUDGET / 2**30:g} GiB) or the --time-budget")
     p.add_argument("--out", default="out/calibrate", help="output directory (state, results)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit saved in --out (same data, model and constants)")
     p.add_argument("--optimizer", default="lm", choices=("lm", "adam", "lbfgs"))
-    p.add_argument("--max-iter", type=num(0, 100_000, integer=True), default=50,
-                   help="iterations in all (default 50)")
+    p.add_argument("--max-iter", type=num(0, 100_000, integer=True),
+                   help="iterations in all: with --model mpm the MPM stages', split over them "
+                        "in proportion to their default budgets (at least one each, the rest "
+                        f"to the last); default the chain's own: {COARSE_BUDGET} per "
+                        "resolution below the working stage, and "
+                        f"{WORKING_BUDGET} for the extrapolated stage or {FINEST_BUDGET} for "
+                        f"the finest alone ({WORKING_BUDGET} for the default {res}); the "
+                        f"analytic surrogate's {SURROGATE_BUDGET} at the start are extra. "
+                        f"Other models: the fit's (default {DEFAULT_MAX_ITER})")
     p.add_argument("--start", default="",
                    help="starting values, e.g. 'M=1.5e9,n=2' (default: the paper's constants)")
     p.add_argument("--learning-rate", type=num(0, 10, lo_open=True),
@@ -117,19 +158,20 @@ def _target(text):
         value = float("nan")
     if not value > 0:
         raise argparse.ArgumentTypeError(f"{text!r}: give a resolution in cells per radius "
-                                         "(a number > 0) or inf for the continuum")
+                                         "(a number > 0) or inf for the continuum (or "
+                                         "--no-extrapolate)")
     return value
 
 
 def _resolutions(text):
-    """``"4,6"`` -> ``(4, 6)``: integers >= the minimum, increasing."""
+    """``"4,7"`` -> ``(4, 7)``: integers >= the minimum, increasing."""
     import argparse
     one = validation.arg_number(validation.MIN_CELLS_PER_RADIUS, None, integer=True,
                                 hint=validation.HINTS["cells_per_radius"])
     values = tuple(one(t.strip()) for t in text.split(","))
     if any(b <= a for a, b in zip(values, values[1:])):
         raise argparse.ArgumentTypeError(f"{text!r}: give the resolutions coarse to fine, each "
-                                         "once (e.g. 4,6)")
+                                         "once (e.g. 4,7)")
     return values
 
 
@@ -174,6 +216,15 @@ def _parse_start(text, free, problems):
     return start
 
 
+def _mpm_target(args):
+    """What the MPM chain extrapolates to: ``None`` (not extrapolated: ``--no-extrapolate``, or
+    one resolution without ``--extrapolate``), a number of cells per radius, or ``inf``."""
+    if args.no_extrapolate or (args.extrapolate is None
+                               and len(args.resolution or MPM_RESOLUTIONS) < 2):
+        return None
+    return float("inf") if args.extrapolate is None else args.extrapolate
+
+
 def _option_problems(args):
     """Options that do not apply to the chosen model / optimiser (silently ignored before)."""
     problems = []
@@ -181,20 +232,31 @@ def _option_problems(args):
         for flag, value in (("--resolution", args.resolution),
                             ("--max-duration", args.max_duration),
                             ("--jacobian", args.jacobian), ("--dtype", args.dtype),
-                            ("--extrapolate", args.extrapolate), ("--order", args.order)):
+                            ("--extrapolate", args.extrapolate),
+                            ("--no-extrapolate", args.no_extrapolate or None),
+                            ("--order", args.order), ("--time-budget", args.time_budget)):
             if value is not None:
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
-    if args.model == "mpm" and args.extrapolate is not None:
-        res = args.resolution or DEFAULT_RESOLUTIONS
-        if len(res) < 2:
+    else:
+        res = args.resolution or MPM_RESOLUTIONS
+        if args.no_extrapolate and args.extrapolate is not None:
+            problems.append("--extrapolate and --no-extrapolate contradict each other; give "
+                            "one")
+        elif args.extrapolate is not None and len(res) < 2:
             problems.append(f"--extrapolate needs two resolutions at least (got --resolution "
                             f"{res[0]}); give e.g. --resolution 4,7")
-        elif not args.extrapolate > res[-1]:
+        elif args.extrapolate is not None and not args.extrapolate > res[-1]:
             problems.append(f"--extrapolate {args.extrapolate:g} is not finer than the finest "
                             f"resolution {res[-1]}; give a larger N, or inf")
-    if args.order is not None and args.extrapolate is None:
-        problems.append("--order applies to --extrapolate only; drop it or give --extrapolate")
+        elif args.order is not None and _mpm_target(args) is None:
+            problems.append("--order applies to an extrapolated fit only (two resolutions or "
+                            "more, without --no-extrapolate); drop it")
+        n_stages = len(res) - 1 if _mpm_target(args) is not None else len(res)
+        if args.max_iter is not None and 0 < args.max_iter < n_stages:
+            problems.append(f"--max-iter {args.max_iter} is fewer than the {n_stages} MPM "
+                            f"stages (one iteration each at least); give {n_stages} or more, "
+                            "or 0 to evaluate the start only")
     if args.jacobian in ("broyden", "difference") and args.optimizer != "lm":
         problems.append(f"--jacobian {args.jacobian} needs --optimizer lm (got "
                         f"{args.optimizer})")
@@ -212,25 +274,92 @@ def _option_problems(args):
     return problems
 
 
-def _mpm_cost(model, tests, n_free, force, soil):
-    """Print the cost of one Jacobian evaluation of the MPM model (its largest nose group) and
-    refuse it above the memory budget unless ``force`` (``ValueError``)."""
+def _groups(model, tests, soil):
+    """The ``(config, velocities)`` of every (nose, batch of velocities) group an evaluation of
+    the MPM model ``model`` on ``tests`` runs once, each checked (``ValueError``)."""
     import numpy as np
 
-    groups = {}
+    velocities = {}
     for m in tests:
-        groups.setdefault(m.configuration, set()).add(m.velocity)
-    worst = None
-    for (nose, half, radius), velocities in groups.items():
-        for v in model.batches(model.nose(nose, half, radius), velocities):
+        velocities.setdefault(m.configuration, set()).add(m.velocity)
+    out = []
+    for (nose, half, radius), vs in velocities.items():
+        for v in model.batches(model.nose(nose, half, radius), vs):
             cfg = model.config(nose, half, radius, v,
                                model.wave_speed_level(float(np.max(v)), soil))
             validation.check_run(cfg, soil, v, 0.0)
-            cost = validation.estimate_cost(cfg, batch=len(v), tangents=n_free)
-            worst = cost if worst is None or cost.memory > worst.memory else worst
-    print(f"estimate (one Jacobian, largest batch, {n_free} tangents, "
-          f"{model.resolution} cells/R): {worst.summary()}")
-    validation.check_memory(worst, force=force)
+            out.append((cfg, v))
+    return out
+
+
+def _mpm_cost(stages, tests, free, force, soil, time_budget):
+    """Print the estimated cost of the MPM ``stages`` (solver runs and minutes) and refuse it
+    (``ValueError``) above the memory budget or ``time_budget`` (minutes) unless ``force``.
+
+    An evaluation runs every group of the stage's rows once (an extrapolated stage's at both
+    resolutions); a stage costs one at its start and one per iteration of its budget.  A
+    ``jacfwd`` counts as 1 + k evaluations for k free constants, in place of the start's (and
+    with ``jacobian="exact"`` of every iteration's); forward differences add k + 1 evaluations
+    of their model (the working stage's coarser resolution), and an extrapolated stage one
+    coarse evaluation at its answer (:func:`calibrate.stages.extrapolation_check`)."""
+    k = len(free)
+    groups, tangents = {}, {}  # per MPMModel: its groups; the most tangents a stage runs it with
+
+    def parts(model):
+        return [model.coarse, model.fine] if hasattr(model, "coarse") else [model]
+
+    def evaluation(model, rows):
+        runs = seconds = 0.0
+        for m in parts(model):
+            if id(m) not in groups:
+                groups[id(m)] = (m, _groups(m, rows, soil))
+            runs += len(groups[id(m)][1])
+            seconds += sum(validation.estimate_cost(cfg, batch=len(v)).seconds
+                           for cfg, v in groups[id(m)][1])
+        return runs, seconds
+
+    lines, total_runs, total_s = [], 0.0, 0.0
+    for j, stage in enumerate(stages):
+        rows = tests.select(stage.model.supported(tests))
+        one = evaluation(stage.model, rows)
+        n = stage.max_iter
+        if stage.jacobian == "exact":
+            counts, how = [(one, (n + 1) * (1 + k))], "jacfwd at every accepted point"
+            jacfwd = True
+        elif stage.jacobian == "broyden":
+            jacfwd = j == 0  # the later stages inherit the Jacobian of the one before
+            counts = [(one, n + (1 + k if jacfwd else 1))]
+            how = "one jacfwd, then Broyden" if jacfwd else "inherited Jacobian, Broyden"
+        else:
+            source = stage.jacobian_model or stage.model
+            jacfwd = False
+            counts = [(evaluation(source, rows), k + 1),
+                      (one, n + (1 if source is not stage.model else 0))]
+            how = f"differences of {source.label}, then Broyden"
+        if hasattr(stage.model, "coarse"):  # the coarse run at the answer (the order check)
+            counts.append((evaluation(stage.model.coarse, rows), 1))
+        for m in parts(stage.model):
+            tangents[id(m)] = max(tangents.get(id(m), 0), k if jacfwd else 0)
+        runs = sum(r * c for (r, _), c in counts)
+        seconds = sum(sec * c for (_, sec), c in counts)
+        lines.append(f"  {stage.name}: {n} iterations, {how}: ~{runs:.0f} solver runs, "
+                     f"~{seconds / 60:.2g} min")
+        total_runs, total_s = total_runs + runs, total_s + seconds
+    for key, (m, todo) in groups.items():
+        worst = max((validation.estimate_cost(cfg, batch=len(v), tangents=tangents.get(key, 0))
+                     for cfg, v in todo), key=lambda c: c.memory)
+        print(f"memory (largest batch, {tangents.get(key, 0)} tangents, {m.resolution} "
+              f"cells/R): {worst.summary()}")
+        validation.check_memory(worst, force=force)
+    print(f"estimated cost of the MPM stages (2-core CPU, compilation excluded): "
+          f"~{total_runs:.0f} solver runs, ~{total_s / 60:.2g} min")
+    for line in lines:
+        print(line)
+    if total_s > 60.0 * time_budget and not force:
+        raise ValueError(f"the MPM stages are estimated at ~{total_runs:.0f} solver runs, "
+                         f"~{total_s / 60:.3g} min, over the --time-budget of {time_budget:g} "
+                         "min; lower --resolution, give fewer --max-iter, raise --time-budget, "
+                         "or pass --force")
 
 
 def main(argv=None) -> int:
@@ -282,25 +411,22 @@ def main(argv=None) -> int:
     staged = None
     try:
         if args.model == "mpm":
-            from .stages import Stage, fit_stages
-            resolutions = args.resolution or DEFAULT_RESOLUTIONS
-            precision = {"dtype": args.dtype} if args.dtype else {}
-            models = [make_model("mpm", resolution=c, max_duration=args.max_duration or 400e-6,
-                                 **precision) for c in resolutions]
-            for m in models:
-                _mpm_cost(m, tests.select(m.supported(tests)), len(free), args.force, base)
-            if args.extrapolate is not None:
-                from .model import ExtrapolatedModel
-                target = None if args.extrapolate == float("inf") else args.extrapolate
-                models[-1] = ExtrapolatedModel(models[-2], models[-1], order=args.order or 1.0,
-                                               target_resolution=target)
-            model = models[-1]
+            from .stages import Stage, fit_stages, mpm_chain
+            # the chain's own Jacobians need Levenberg-Marquardt; Adam and L-BFGS take the
+            # gradient of every stage
+            mpm = mpm_chain(args.resolution or MPM_RESOLUTIONS, target=_mpm_target(args),
+                            order=args.order or 1.0, dtype=args.dtype or "float32",
+                            max_iter=args.max_iter, max_duration=args.max_duration,
+                            jacobian=args.jacobian or (None if args.optimizer == "lm"
+                                                       else "exact"))
+            _mpm_cost(mpm, tests, free, args.force, base,
+                      DEFAULT_TIME_BUDGET if args.time_budget is None else args.time_budget)
+            model = mpm[-1].model
             # the analytic surrogate starts the chain where it can predict with the soil
             surrogate = make_model("analytic")
-            stages = ([Stage(surrogate, max_iter=args.max_iter)]
+            stages = ([Stage(surrogate, max_iter=SURROGATE_BUDGET)]
                       if surrogate.predicts_with(base) else [])
-            stages += [Stage(m, max_iter=args.max_iter, jacobian=args.jacobian or "exact")
-                       for m in models]
+            stages += mpm
             staged = fit_stages(tests, stages, free=free, start=start or None, base=base,
                                 optimizer=args.optimizer, state_dir=args.out, resume=args.resume,
                                 progress=not args.no_progress, ftol=1e-3, xtol=1e-3,
@@ -311,7 +437,8 @@ def main(argv=None) -> int:
             model = make_model(args.model)
             result = fit(tests, model, free=free, start=start or None, base=base,
                          optimizer=args.optimizer,
-                         max_iter=args.max_iter, state_dir=args.out, resume=args.resume,
+                         max_iter=DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter,
+                         state_dir=args.out, resume=args.resume,
                          progress=not args.no_progress,
                          learning_rate=0.05 if args.learning_rate is None else args.learning_rate)
     except KeyboardInterrupt:
@@ -334,7 +461,7 @@ def main(argv=None) -> int:
     chain_start = ({n: start.get(n, float(getattr(base, n))) for n in free}
                    if staged is not None else result.start)
     if staged is not None and staged.discretisation is None:
-        print("(one MPM resolution: give two, e.g. --resolution 4,6, for the discretisation "
+        print("(one MPM resolution: give two, e.g. --resolution 4,7, for the discretisation "
               "uncertainty)")
     for line in discretisation_notes(staged):
         print(line)

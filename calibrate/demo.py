@@ -11,7 +11,9 @@ the truth.  From a start 30 % off, two stages (:mod:`calibrate.stages`):
 1. the analytic surrogate (seconds), on the rows it can predict;
 2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's 16
    (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
-   forward differences at 4 cells per radius, then Broyden-updated, five iterations at most.
+   forward differences at 4 cells per radius, then Broyden-updated, five iterations at most
+   (:func:`calibrate.stages.mpm_chain`, which builds ``jaxpen-calibrate --model mpm``'s
+   chain too).
 
 ``--no-extrapolate`` fits 4, then 7 cells per radius alone; ``--model analytic`` fits the
 surrogate to its own twin (``twin_analytic.csv``, about a minute).  The MPM runs are float32
@@ -34,6 +36,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 from calibrate.console import brief, report_line  # noqa: E402
+from calibrate.stages import MPM_RESOLUTIONS, SURROGATE_BUDGET, mpm_chain  # noqa: E402
 
 from jaxpen import SandParams, soil  # noqa: E402
 
@@ -43,7 +46,6 @@ OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
 #: alpha: the quasi-steady forces; A: the peaks); M is not determined by these data, B and G are
 #: (weaker) but held to keep the demo within 10 minutes (docs/calibration.md)
 MPM_FREE = ("n", "A", "alpha")
-MPM_RESOLUTIONS = (4, 7)
 #: the resolution (cells per radius) the bundled twin data were made at (twin.csv's header)
 DATA_RESOLUTION = 16
 #: the order of convergence the extrapolation assumes (see the module docstring)
@@ -57,32 +59,6 @@ def soil_summary(params: SandParams) -> None:
     print(f"  f(rho1 = {float(r1):.0f}) = {float(p1) / 1e6:.2f} MPa, "
           f"f(rho4 = {float(r4):.0f}) = {float(p4) / 1e6:.2f} MPa; loading sound speed "
           f"{float(c[0]):.1f} m/s at rho1, {float(c[1]):.1f} m/s at rho4")
-
-
-def mpm_stages(resolutions, dtype="float32", extrapolate=False, order=DEMO_ORDER,
-               max_iter=None) -> list:
-    """The demo's MPM stages, coarse to fine (``max_iter``: the budget of every stage; default
-    4, and 3 for the last of a plain chain, 5 for an extrapolated one)."""
-    import calibrate
-    mpm = [calibrate.MPMModel(resolution=c, dtype=dtype) for c in resolutions]
-    if extrapolate and len(mpm) >= 2:
-        # The working stage: the two finest resolutions extrapolated to the data's own, from a
-        # forward-difference Jacobian of the coarser one at its start (one coarse run per
-        # constant), scaled to the extrapolated forces, then Broyden-updated.  The coarser
-        # resolutions, if any, are fitted first.  (jacfwd at 4 cells per radius gave as good a
-        # first step, and cost 184 s against about 50 s with compilation.)
-        working = calibrate.ExtrapolatedModel(mpm[-2], mpm[-1], order=order,
-                                              target_resolution=DATA_RESOLUTION)
-        budget = [4] * (len(mpm) - 2) + [5]
-        kinds = ["broyden"] * (len(mpm) - 2) + ["difference"]
-        models = mpm[:-2] + [working]
-    else:
-        models, budget = list(mpm), [4] * (len(mpm) - 1) + [3]
-        kinds = ["broyden"] * len(mpm)
-    budget = [max_iter if max_iter is not None else b for b in budget]
-    return [calibrate.Stage(m, max_iter=n_it, jacobian=kind,
-                            jacobian_model=m.coarse if kind == "difference" else None)
-            for m, n_it, kind in zip(models, budget, kinds)]
 
 
 def mpm_demo(a) -> int:
@@ -119,8 +95,10 @@ def mpm_demo(a) -> int:
     # Each test runs on its own, as long and as deep as it needs (the model's default).  Every
     # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
     # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
-    stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=30)]
-    stages += mpm_stages(a.resolutions, a.dtype, a.extrapolate, a.order, a.max_iter)
+    stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=SURROGATE_BUDGET)]
+    target = DATA_RESOLUTION if a.extrapolate and len(a.resolutions) >= 2 else None
+    stages += mpm_chain(a.resolutions, target=target, order=a.order, dtype=a.dtype,
+                        max_iter=a.max_iter)
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
                                   state_dir=a.out, resume=a.resume, progress=not a.no_progress,
                                   ftol=1e-3, xtol=1e-3, gtol=1e-6)
@@ -163,8 +141,10 @@ def main(argv=None) -> int:
     p.add_argument("--resolutions", default=",".join(map(str, MPM_RESOLUTIONS)),
                    help="MPM cells per radius of the MPM stages, coarse to fine (default 4,7)")
     p.add_argument("--max-iter", type=int, default=None,
-                   help="iterations per MPM stage (default 4 at the coarse resolution(s), 3 at "
-                        "the finest; analytic 30)")
+                   help="the MPM stages' iterations in all, split in proportion to their "
+                        "default budgets (default: 5 for the extrapolated stage, 4 + 3 "
+                        "without --extrapolate; the surrogate's 30 are extra); --model "
+                        "analytic: the fit's (default 30)")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),
                    help="precision of the MPM runs (default float32: 1.5 x faster, forces as "
                         "float64's to 4e-4; the fit itself is float64 either way)")

@@ -39,9 +39,18 @@ from .fit import MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
 from .model import Model
 
-__all__ = ["Stage", "StagedFit", "fit_stages"]
+__all__ = ["Stage", "StagedFit", "fit_stages", "mpm_chain", "split_budget", "MPM_RESOLUTIONS"]
 
 STAGES_FILE = "stages.json"
+
+#: MPM cells per radius of the chain's stages, coarse to fine, by default (``make demo`` and
+#: ``jaxpen-calibrate --model mpm``)
+MPM_RESOLUTIONS = (4, 7)
+#: iterations of the analytic surrogate's stage that starts a chain (seconds of work)
+SURROGATE_BUDGET = 30
+#: iterations of :func:`mpm_chain`'s stages by default: every coarser stage, the finest of a
+#: plain chain, the extrapolated working stage
+COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +138,98 @@ def _summary(stage: Stage, result: FitResult, rows) -> dict:
             "jacobian_u": result.jacobian_u, "start": result.start,
             "residuals": result.residuals, "residuals_start": result.residuals_start,
             "rows": [m.label() for m in rows], "trial_events": trial_events(result.history)}
+
+
+def split_budget(total: int, budgets: Sequence[int]) -> list[int]:
+    """``total`` iterations split over stages in proportion to their ``budgets``: at least one
+    each (with ``total`` 0, none), the remainder to the last (the working stage); the budgets
+    themselves where ``total`` is their sum.
+
+    Raises:
+        ValueError: ``0 < total < len(budgets)``, or a budget < 1.
+    """
+    budgets = [int(b) for b in budgets]
+    total = int(total)
+    if not budgets or min(budgets) < 1:
+        raise ValueError(f"budgets {budgets}: give one positive budget per stage")
+    if total == 0:
+        return [0] * len(budgets)
+    if total < len(budgets):
+        raise ValueError(f"{total} iterations cannot give each of the {len(budgets)} stages one")
+    whole = sum(budgets)
+    share = [max(1, total * b // whole) for b in budgets[:-1]]
+    while sum(share) > total - 1:  # the last keeps one at least
+        share[share.index(max(share))] -= 1
+    return share + [total - sum(share)]
+
+
+def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | None = None,
+              order: float = 1.0, dtype: str | None = "float32", max_iter: int | None = None,
+              max_duration: float | None = None, jacobian: str | None = None) -> list:
+    """The MPM stages of a chain, coarse to fine (``make demo``'s and ``jaxpen-calibrate
+    --model mpm``'s).
+
+    Args:
+        resolutions: cells per radius, increasing.
+        target: ``None``: the plain chain, one stage per resolution (the coarsest takes one
+            ``jacfwd`` at its start, the others inherit it; Broyden updates throughout);
+            a number ``N``: the coarser resolutions fitted first, then a working stage fitting
+            the two finest Richardson-extrapolated to ``N`` cells per radius
+            (:class:`~calibrate.model.ExtrapolatedModel`, assumed ``order``), from a Jacobian
+            by forward differences of its coarse resolution at its start (one coarse run per
+            constant, scaled to the extrapolated forces), then Broyden-updated;
+            ``math.inf``: the same, extrapolated to the continuum (for measurements).
+        order: the extrapolation's assumed order of convergence.
+        dtype: precision of the solver runs (``None``: the solver's default, float64); the fit
+            itself is float64 either way.
+        max_iter: the MPM iterations in all, split over the stages by :func:`split_budget` in
+            proportion to the default budgets (``None``: those, ``COARSE_BUDGET`` at every
+            coarser resolution, then ``FINEST_BUDGET`` for the finest of a plain chain or
+            ``WORKING_BUDGET`` for an extrapolated working stage).
+        max_duration: longest simulated time per test, s (``None``: the model's default).
+        jacobian: ``None``: the kinds above; ``"exact"``, ``"broyden"`` or ``"difference"``:
+            that kind at every stage (differences of the stage's own model).
+
+    Raises:
+        ValueError: no resolution, not increasing, a target without two resolutions or not
+            finer than the finest, an unknown Jacobian kind, or ``max_iter`` below the number
+            of stages (but 0).
+    """
+    from .model import ExtrapolatedModel, MPMModel
+    resolutions = tuple(int(c) for c in resolutions)
+    if not resolutions or any(b <= a for a, b in zip(resolutions, resolutions[1:])):
+        raise ValueError(f"resolutions {resolutions}: give one or more, coarse to fine")
+    if jacobian not in (None, "exact", "broyden", "difference"):
+        raise ValueError(f"jacobian={jacobian!r}: use None, 'exact', 'broyden' or 'difference'")
+    kw = {} if max_duration is None else {"max_duration": max_duration}
+    if dtype is not None:
+        kw["dtype"] = dtype
+    mpm = [MPMModel(resolution=c, **kw) for c in resolutions]
+    if target is not None:
+        if len(mpm) < 2:
+            raise ValueError(f"extrapolation needs two resolutions at least (got {resolutions})")
+        if not target > resolutions[-1]:
+            raise ValueError(f"target {target:g} is not finer than the finest resolution "
+                             f"{resolutions[-1]}")
+        # (jacfwd at 4 cells per radius gave as good a first step as the coarse differences,
+        # and cost 184 s against about 50 s with compilation: docs/calibration.md)
+        working = ExtrapolatedModel(mpm[-2], mpm[-1], order=order,
+                                    target_resolution=None if math.isinf(target) else target)
+        models = mpm[:-2] + [working]
+        budget = [COARSE_BUDGET] * (len(mpm) - 2) + [WORKING_BUDGET]
+        kinds = ["broyden"] * (len(mpm) - 2) + ["difference"]
+    else:
+        models = list(mpm)
+        budget = [COARSE_BUDGET] * (len(mpm) - 1) + [FINEST_BUDGET]
+        kinds = ["broyden"] * len(mpm)
+    if max_iter is not None:
+        budget = split_budget(max_iter, budget)
+    if jacobian is not None:
+        kinds = [jacobian] * len(models)
+    return [Stage(m, max_iter=n_it, jacobian=kind,
+                  jacobian_model=(m.coarse if kind == "difference" and jacobian is None
+                                  else None))
+            for m, n_it, kind in zip(models, budget, kinds)]
 
 
 def _fingerprint(tests, stages, free, base):

@@ -477,17 +477,19 @@ def test_the_bundled_mpm_twin_is_labelled_synthetic_and_complete():
 
 
 def test_the_demos_stages():
-    from calibrate.demo import DATA_RESOLUTION, mpm_stages
-    plain = mpm_stages((4, 7))
+    from calibrate.demo import DATA_RESOLUTION
+    from calibrate.stages import mpm_chain
+    plain = mpm_chain((4, 7))
     assert [(s.name, s.max_iter) for s in plain] == [("mpm4", 4), ("mpm7", 3)]
     assert all(s.jacobian == "broyden" and s.model.config_overrides == {"dtype": "float32"}
                for s in plain)
     # extrapolated: the coarser resolutions are fitted first; the working stage extrapolates
-    # the two finest to the data's resolution with the given order, from a difference Jacobian
-    ext = mpm_stages((4, 6, 8), extrapolate=True, order=2.0, max_iter=5)
+    # the two finest to the data's resolution with the given order, from a difference Jacobian;
+    # max_iter: the iterations in all, in proportion to the default budgets 4 and 5
+    ext = mpm_chain((4, 6, 8), target=DATA_RESOLUTION, order=2.0, max_iter=10)
     assert [(s.name, s.max_iter, s.jacobian) for s in ext] == [
-        ("mpm4", 5, "broyden"), ("mpm6-8-to-16", 5, "difference")]
-    working = mpm_stages((4, 7), extrapolate=True)
+        ("mpm4", 4, "broyden"), ("mpm6-8-to-16", 6, "difference")]
+    working = mpm_chain((4, 7), target=DATA_RESOLUTION, order=2.0)
     assert [(s.name, s.max_iter) for s in working] == [("mpm4-7-to-16", 5)]
     assert working[0].jacobian_model is working[0].model.coarse  # the cheap differences
     last = ext[-1].model
@@ -581,3 +583,36 @@ def test_a_coarse_models_differences_start_the_jacobian_scaled_to_the_fitted_mod
     exact = calibrate.fit(tests, Discretised(8), **{**kw, "jacobian": "exact"})
     # a forward difference of 1 % in u: within a few per cent of the local derivative here
     np.testing.assert_allclose(own.jacobian_u, exact.jacobian_u, rtol=0.03)
+
+
+def test_the_chain_to_the_continuum():
+    from calibrate.stages import MPM_RESOLUTIONS, mpm_chain
+    (stage,) = mpm_chain(MPM_RESOLUTIONS, target=math.inf, order=1.0)
+    assert isinstance(stage.model, calibrate.ExtrapolatedModel)
+    assert stage.model.target_resolution is None and stage.name == "mpm4-7-to-inf"
+    assert stage.model.resolutions == MPM_RESOLUTIONS and stage.model.order == 1.0
+    assert (stage.max_iter, stage.jacobian) == (5, "difference")
+    assert stage.jacobian_model is stage.model.coarse
+    # an explicit Jacobian kind on every stage, differences then of the stage's own model
+    ext = mpm_chain((4, 6, 8), target=math.inf, jacobian="exact", dtype=None, max_duration=2e-4)
+    assert [(s.jacobian, s.jacobian_model) for s in ext] == [("exact", None)] * 2
+    assert ext[0].model.config_overrides == {} and ext[0].model.max_duration == 2e-4
+    for bad in (dict(target=math.inf, resolutions=(4,)), dict(target=6.0),
+                dict(resolutions=(7, 4)), dict(max_iter=1, resolutions=(4, 6, 8))):
+        with pytest.raises(ValueError):
+            mpm_chain(**{"resolutions": MPM_RESOLUTIONS, **bad})
+
+
+@pytest.mark.parametrize("total", [0, 3, 4, 5, 7, 11, 12, 100])
+def test_the_iterations_split_over_the_stages_sum_to_the_total(total):
+    from calibrate.stages import split_budget
+    for budgets in ([5], [4, 3], [4, 5], [4, 4, 3], [4, 4, 4, 5], [10, 1, 1]):
+        if 0 < total < len(budgets):
+            with pytest.raises(ValueError, match="cannot give each"):
+                split_budget(total, budgets)
+            continue
+        split = split_budget(total, budgets)
+        assert sum(split) == total and len(split) == len(budgets)
+        assert all(n >= 1 for n in split) if total else split == [0] * len(budgets)
+    assert split_budget(12, [4, 4, 3]) == [4, 4, 4]  # the rest to the last, working stage
+    assert split_budget(7, [4, 3]) == [4, 3] and split_budget(3, [10, 1, 1]) == [1, 1, 1]

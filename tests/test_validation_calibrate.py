@@ -117,7 +117,16 @@ def refused(argv, capsys, text):
     (["--model", "mpm", "--resolution", "4,7", "--extrapolate", "6"],
      "not finer than the finest resolution 7"),
     (["--model", "mpm", "--resolution", "4,7", "--extrapolate", "-1"], "or inf for the continuum"),
-    (["--model", "mpm", "--resolution", "4,7", "--order", "2"], "--order applies to --extrapolate"),
+    (["--model", "mpm", "--resolution", "4,7", "--no-extrapolate", "--order", "2"],
+     "--order applies to an extrapolated fit only"),
+    (["--model", "mpm", "--resolution", "5", "--order", "2"],
+     "--order applies to an extrapolated fit only"),
+    (["--model", "mpm", "--extrapolate", "16", "--no-extrapolate"], "contradict each other"),
+    (["--model", "analytic", "--no-extrapolate"], "--no-extrapolate applies to --model mpm"),
+    (["--model", "piston", "--time-budget", "5"], "--time-budget applies to --model mpm"),
+    (["--model", "mpm", "--time-budget", "0"], "'0' is outside (0, inf) min"),
+    (["--model", "mpm", "--resolution", "4,6,8", "--max-iter", "1"],
+     "--max-iter 1 is fewer than the 2 MPM stages"),
     (["--model", "mpm", "--jacobian", "broyden", "--optimizer", "adam"],
      "--jacobian broyden needs --optimizer lm"),
     (["--max-iter", "-1"], "--max-iter: '-1' is outside [0, 100000]"),
@@ -197,6 +206,66 @@ def test_mpm_fit_over_the_memory_budget_is_refused(tmp_path, capsys):
     rows = HEADER + ("flat,,200,peak_force,111856,3300,syn\n"
                      "flat,,200,quasi_steady_force,60000,3000,syn\n")  # one run
     code, err = run([write(tmp_path, rows), "--model", "mpm", "--resolution", "100",
-                     "--out", str(tmp_path / "o"), "--no-progress"], capsys)
+                     "--dtype", "float64", "--out", str(tmp_path / "o"), "--no-progress"],
+                    capsys)
     assert code == 2 and len(err) == 1 and "over the 8 GiB memory budget" in err[0], err
     assert not (tmp_path / "o" / "fit_state.json").exists()
+
+
+class Reached(Exception):
+    """Raised by a stand-in for ``fit_stages``: the command got past its checks."""
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    """``fit_stages`` replaced by a stand-in that records the chain and runs nothing."""
+    import calibrate.stages
+    chains = []
+
+    def stand_in(tests, stages, **kw):
+        chains.append(list(stages))
+        raise Reached
+    monkeypatch.setattr(calibrate.stages, "fit_stages", stand_in)
+    return chains
+
+
+def test_mpm_fit_over_the_time_budget_is_refused_before_any_run(tmp_path, capsys, no_fit):
+    argv = [write(tmp_path, GOOD), "--model", "mpm", "--resolution", "4,12", "--free", "A",
+            "--time-budget", "0.01", "--out", str(tmp_path / "o"), "--no-progress"]
+    code, err = run(argv, capsys)
+    assert code == 2 and len(err) == 1 and not no_fit, err
+    assert "solver runs" in err[0] and "min, over the --time-budget of 0.01 min" in err[0]
+    assert "--force" in err[0] and not (tmp_path / "o").exists()
+    # the estimate is printed before, and --force lifts the budget (up to the fit, which the
+    # stand-in stops)
+    with pytest.raises(Reached):
+        cli_main(argv + ["--force"])
+    out = capsys.readouterr().out
+    assert "estimated cost of the MPM stages" in out and "solver runs" in out and "min" in out
+    assert len(no_fit) == 1
+
+
+def test_mpm_defaults_are_the_demos_chain(tmp_path, capsys, no_fit):
+    data = write(tmp_path, GOOD)
+    with pytest.raises(Reached):
+        cli_main([data, "--model", "mpm", "--free", "A", "--out", str(tmp_path / "o"),
+                  "--no-progress"])
+    (chain,) = no_fit
+    # the surrogate's own 30 iterations, then 4 and 7 cells/R extrapolated to the continuum,
+    # float32, from the coarse resolution's differences
+    assert [(s.name, s.max_iter, s.jacobian) for s in chain] == [
+        ("analytic", 30, "exact"), ("mpm4-7-to-inf", 5, "difference")]
+    working = chain[-1]
+    assert working.model.target_resolution is None and working.model.order == 1.0
+    assert working.jacobian_model is working.model.coarse
+    assert working.model.coarse.config_overrides == {"dtype": "float32"}
+    # --max-iter: the MPM iterations in all; an explicit --jacobian applies to every MPM stage
+    with pytest.raises(Reached):
+        cli_main([data, "--model", "mpm", "--free", "A", "--resolution", "4,6,8",
+                  "--no-extrapolate", "--max-iter", "12", "--jacobian", "difference",
+                  "--dtype", "float64", "--out", str(tmp_path / "o"), "--no-progress"])
+    mpm = no_fit[-1][1:]
+    assert [s.name for s in mpm] == ["mpm4", "mpm6", "mpm8"]
+    assert sum(s.max_iter for s in mpm) == 12
+    assert all(s.jacobian == "difference" and s.jacobian_model is None for s in mpm)
+    assert mpm[0].model.config_overrides == {"dtype": "float64"}
