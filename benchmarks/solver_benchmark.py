@@ -1,9 +1,11 @@
 """Benchmark of the MPM solver on the reference case (not a test).
 
 Reference: flat 20 mm rod (R = 10 mm), 276 m/s, constant velocity, 10 cells per radius, 150 µs,
-default sand.  Prints compile time, forward time (median), vmap over 8 velocities, jacfwd over
-the 6 calibrated constants, checkpointed grad and the process's peak memory, a resolution study
-(peak and quasi-steady force, cost exponent) and the throughput in particle-steps per second.
+default sand, APIC on the uniform grid: a fixed workload, the one the suite's and the demo's
+times are stated against (``--transfer default`` times SimConfig's default transfer instead).
+Prints compile time, forward time (median), vmap over 8 velocities, jacfwd over the 6
+calibrated constants, checkpointed grad and the process's peak memory, a resolution study (peak
+and quasi-steady force, cost exponent) and the throughput in particle-steps per second.
 
     .venv/bin/python benchmarks/solver_benchmark.py            # everything (~10 min, 2 cores)
     .venv/bin/python benchmarks/solver_benchmark.py --quick    # coarser, fewer repeats
@@ -95,6 +97,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--parts", default="forward,vmap,jacfwd,grad,resolution")
     ap.add_argument("--resolutions", default=None, help="comma-separated cells per radius")
+    ap.add_argument("--transfer", choices=("apic", "default"), default="apic",
+                    help="the reference's APIC (default) or SimConfig's default transfer")
     args = ap.parse_args()
     cells = args.cells or (8 if args.quick else 10)
     repeats = args.repeats or (1 if args.quick else 3)
@@ -103,13 +107,14 @@ def main():
     parts = set(args.parts.split(","))
     peak_force, quasi_steady_force = _signals()
 
-    cfg = jaxpen.SimConfig(cells_per_radius=cells)
+    transfer = jaxpen.APIC() if args.transfer == "apic" else jaxpen.SimConfig().transfer
+    cfg = jaxpen.SimConfig(cells_per_radius=cells, transfer=transfer)
     params = jaxpen.SandParams()
     lay = layout(cfg)
     n_p = lay.particles.shape[0]
     n_steps = lay.n_out * lay.steps_per_output
     print(f"device: {jax.devices()[0]}  (x64)  reference: flat R = 10 mm, {V_REF} m/s, "
-          f"{cells} cells/R, {cfg.duration * 1e6:.0f} µs")
+          f"{cells} cells/R, {cfg.duration * 1e6:.0f} µs, {transfer}")
     print(f"  particles {n_p}, nodes {lay.rows * lay.cols}, steps {n_steps} "
           f"(dt = {lay.dt * 1e9:.1f} ns, {lay.steps_per_output} per output)")
 

@@ -1,6 +1,6 @@
 """How the resolved forces depend on the time step, and what limits the step (not a test).
 
-The study of ``benchmarks/README.md`` ("The time step"), in four parts:
+The study of ``benchmarks/README.md`` ("The time step"), in six parts:
 
 * ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
   (``calibrate.MPMModel``, with the sharp flat edge) with APIC on the uniform grid, at three
@@ -14,6 +14,8 @@ The study of ``benchmarks/README.md`` ("The time step"), in four parts:
 * ``cfl``: the largest CFL number a flat nose at 400 m/s reaches (the calibration model as it is), as a multiple of the step's
   ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
   piston shock) does not hold, and by how much.
+* ``monitor``: the soft constants of ``cfl`` at steps on both sides of the limit: whether the
+  runs the monitor passes are stable and those it flags are not.
 * ``early``: the first 16 µs of the flat nose at 200 m/s at 4-16 cells per radius: when the
   filtered peak occurs, and whether the face is relieved from its edge.
 
@@ -76,7 +78,11 @@ def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
 
 
 def _forces(cfg, params, velocity, width):
-    res = _run(cfg, params, velocity)
+    return _forces_of(_run(cfg, params, velocity), width)
+
+
+def _forces_of(res, width):
+    """Peak and quasi-steady force (kN) and the largest CFL number of a run."""
     return (float(signals.peak_force(res, width=width)) / 1e3,
             float(signals.quasi_steady_force(res, width=width)) / 1e3,
             float(np.max(res.max_cfl)))
@@ -139,6 +145,22 @@ def part_cfl():
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def part_monitor():
+    print("\nthe stability monitor against the runs: flat nose at 400 m/s, the soft constants of "
+          "cfl, calibration model; largest CFL number, NaN, peak / quasi-steady force (kN), "
+          "range of the 1 µs samples after 20 µs (kN)")
+    soft = PAPER.replace(n=1.668, A=221.1, alpha=0.3823)
+    for n, cfls in ((7, (0.19, 0.5, 0.9, 1.2)), (16, (0.19, 0.5))):
+        for cfl in cfls:
+            cfg, width = _model_config(n, "flat", 400.0, params=soft, cfl=cfl)
+            res = _run(cfg, soft, 400.0)
+            peak, qs, mc = _forces_of(res, width)
+            f, t = np.asarray(res.force) / 1e3, np.asarray(res.t)
+            print(f"  {n:2d} cells/R, cfl {cfl:4.2f}: CFL {mc:.2f}, NaN "
+                  f"{bool(np.asarray(res.has_nan).any())}, {peak:6.1f} / {qs:5.1f} kN, samples "
+                  f"{f[t > 20e-6].min():.0f}-{f[t > 20e-6].max():.0f} kN", flush=True)
+
+
 def part_early():
     force_1d = float(analytic.piston_shock(200.0, PAPER).stress) * np.pi * R**2
     print(f"\nfirst 16 µs, flat nose at 200 m/s, as multiples of the 1D piston force "
@@ -176,7 +198,8 @@ def part_transfers():
               f"{(p2 / p1 - 1) * 100:+.1f} / {(q2 / q1 - 1) * 100:+.1f} % |", flush=True)
 
 
-PARTS = {"transfers": part_transfers, "parts": part_parts, "long": part_long, "cfl": part_cfl, "early": part_early}
+PARTS = {"transfers": part_transfers, "parts": part_parts, "long": part_long, "cfl": part_cfl,
+         "monitor": part_monitor, "early": part_early}
 
 
 def main(argv=None):

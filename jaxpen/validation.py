@@ -43,6 +43,7 @@ from .config import (HALF_ANGLE_RANGE, MIN_CELLS_PER_RADIUS, MIN_TRAVEL_CELLS, R
 __all__ = [
     "VELOCITY_RANGE", "FRICTION_MAX", "RADIUS_RANGE", "HALF_ANGLE_RANGE", "MIN_CELLS_PER_RADIUS",
     "MIN_TRAVEL_CELLS", "MEMORY_BUDGET", "BYTES_PER_PARTICLE", "BASE_MEMORY", "THROUGHPUT",
+    "ROUND_TRIP_COST",
     "HINTS", "CoarseResolutionWarning",
     "number", "check_velocity", "check_friction", "config_problems", "validate_config",
     "check_run", "Cost", "estimate_cost", "check_memory", "quasi_steady_note",
@@ -63,6 +64,10 @@ BASE_MEMORY = 0.4e9
 #: Forward-run throughput for the time estimate, particle-steps/s: the 2-core CPU of
 #: benchmarks/README.md (4.09 M, float64); a GPU is faster.
 THROUGHPUT = 4.0e6
+#: Cost of each particle-grid round trip past the first (``AbstractTransfer.round_trips``), in
+#: APIC steps: 6 cells/R flat runs, float32, took 1.32 s with APIC, 2.22 s with
+#: ``FMPM(4, affine=True)`` and 3.31 s with ``FMPM(8, affine=True)`` (benchmarks/README.md).
+ROUND_TRIP_COST = 0.22
 
 
 #: The fix appended to an out-of-range option of the commands.
@@ -254,7 +259,7 @@ class Cost(NamedTuple):
         runs = f" × {self.batch} runs" if self.batch > 1 else ""
         return (f"{self.particles} particles × {self.steps} steps{runs}: ~{self.memory / 1e9:.2g} "
                 f"GB memory, ~{_duration(self.seconds)} on a 2-core CPU "
-                f"({THROUGHPUT / 1e6:g} M particle-steps/s; a GPU is faster)")
+                f"({THROUGHPUT / 1e6:g} M APIC particle-steps/s; a GPU is faster)")
 
 
 def _duration(s):
@@ -276,7 +281,8 @@ def estimate_cost(config, batch: int = 1, tangents: int = 0) -> Cost:
     item = 4 if config.dtype == "float32" else 8
     snaps = len(config.outputs.snapshot_times) * n * 7 * item
     memory = BASE_MEMORY + batch * width * (n * per + snaps)
-    return Cost(n, steps, memory, batch * width * n * steps / THROUGHPUT, batch)
+    per_step = 1.0 + ROUND_TRIP_COST * (config.transfer.round_trips - 1)
+    return Cost(n, steps, memory, batch * width * n * steps * per_step / THROUGHPUT, batch)
 
 
 def check_memory(cost: Cost, force: bool = False, budget: float = MEMORY_BUDGET) -> None:

@@ -124,7 +124,12 @@ def test_cost_estimate_and_memory_budget():
     lay = jaxpen.config.layout(cfg)
     assert cost.steps == lay.n_out * lay.steps_per_output
     assert cost.memory == pytest.approx(validation.BASE_MEMORY + cost.particles * 1300)
-    assert cost.seconds == pytest.approx(cost.particles * cost.steps / validation.THROUGHPUT)
+    # the default FMPM(6) makes five round trips more per step than APIC
+    per_step = 1 + 5 * validation.ROUND_TRIP_COST
+    assert cost.seconds == pytest.approx(cost.particles * cost.steps * per_step
+                                         / validation.THROUGHPUT)
+    apic = validation.estimate_cost(dataclasses.replace(cfg, transfer=jaxpen.APIC()))
+    assert apic.seconds == pytest.approx(cost.particles * cost.steps / validation.THROUGHPUT)
     assert "12288 particles" in cost.summary()
     sweep = validation.estimate_cost(cfg, batch=8)
     assert sweep.memory - validation.BASE_MEMORY == pytest.approx(8 * cost.particles * 1300)

@@ -40,6 +40,12 @@ class AbstractTransfer(eqx.Module):
     # affine matrix ``C`` (1/s) through the transfer.
 
     @property
+    def round_trips(self) -> int:
+        """Particle → grid → particle round trips per step: 1, ``order`` for :class:`FMPM` (each
+        one past the first costs about a fifth of an APIC step, ``jaxpen.validation``)."""
+        return 1
+
+    @property
     def needs_start_velocity(self) -> bool:
         """True when :meth:`particle_velocity` reads the start-of-step grid velocity (FLIP)."""
         return False
@@ -97,6 +103,12 @@ class PICFLIP(AbstractTransfer):
     affine: bool = eqx.field(static=True, default=False, init=False)
 
     @property
+    def round_trips(self) -> int:
+        """Particle → grid → particle round trips per step: 1, ``order`` for :class:`FMPM` (each
+        one past the first costs about a fifth of an APIC step, ``jaxpen.validation``)."""
+        return 1
+
+    @property
     def needs_start_velocity(self) -> bool:
         return self.flip > 0.0
 
@@ -139,6 +151,10 @@ class FMPM(AbstractTransfer):
 
     order: int = eqx.field(static=True, default=3)
     affine: bool = eqx.field(static=True, default=False)
+
+    @property
+    def round_trips(self) -> int:
+        return self.order
 
     def grid_velocity(self, lumped, round_trip):
         def one_term(_, carry):
