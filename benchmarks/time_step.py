@@ -14,8 +14,9 @@ The study of ``benchmarks/README.md`` ("The time step"), in six parts:
 * ``cfl``: the largest CFL number a flat nose at 400 m/s reaches (the calibration model as it is), as a multiple of the step's
   ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
   piston shock) does not hold, and by how much.
-* ``monitor``: the soft constants of ``cfl`` at steps on both sides of the limit: whether the
-  runs the monitor passes are stable and those it flags are not.
+* ``monitor``: the soft constants of ``cfl`` at steps on both sides of the limit, with the
+  default transfer on the graded grid: whether the runs the monitor passes are stable and those
+  it flags are not.
 * ``early``: the first 16 µs of the flat nose at 200 m/s at 4-16 cells per radius: when the
   filtered peak occurs, and whether the face is relieved from its edge.
 
@@ -64,9 +65,14 @@ def _run(cfg, params, velocity):
 
 
 #: the configuration the parts' study of the step was made with, on which it found the
-#: transfer's dissipation: APIC on the uniform grid (the calibration model's default is
-#: SimConfig's step-independent transfer on the graded grid; ``cfl`` studies that one).
+#: transfer's dissipation: APIC on the uniform grid (the calibration model's own, stated here
+#: so that the study stays what it is whatever the model runs).
 APIC_UNIFORM = dict(transfer=jaxpen.APIC(), radial_grading=None)
+
+
+#: the solver's default transfer on the graded grid, where the particle monitor flagged stable
+#: runs (the monitor part)
+DEFAULT_GRADED = dict(transfer=jaxpen.SimConfig().transfer, radial_grading=jaxpen.RadialGrading())
 
 
 def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
@@ -147,12 +153,12 @@ def part_cfl():
 
 def part_monitor():
     print("\nthe stability monitor against the runs: flat nose at 400 m/s, the soft constants of "
-          "cfl, calibration model; largest CFL number, NaN, peak / quasi-steady force (kN), "
+          "cfl, calibration model with the default transfer on the graded grid; largest CFL number, NaN, peak / quasi-steady force (kN), "
           "range of the 1 µs samples after 20 µs (kN)")
     soft = PAPER.replace(n=1.668, A=221.1, alpha=0.3823)
     for n, cfls in ((7, (0.19, 0.5, 0.9, 1.2)), (16, (0.19, 0.5))):
         for cfl in cfls:
-            cfg, width = _model_config(n, "flat", 400.0, params=soft, cfl=cfl)
+            cfg, width = _model_config(n, "flat", 400.0, params=soft, cfl=cfl, **DEFAULT_GRADED)
             res = _run(cfg, soft, 400.0)
             peak, qs, mc = _forces_of(res, width)
             f, t = np.asarray(res.force) / 1e3, np.asarray(res.t)

@@ -162,7 +162,6 @@ class AnalyticModel(Model):
         self.cone_method = cone_method
 
     def describe(self):
-        import jaxpen
         return {"name": self.name, "cone_method": self.cone_method}
 
     #: the observables the closed forms give
@@ -259,13 +258,13 @@ class MPMModel(Model):
     step is ``cfl`` of the CFL limit of the trial soil's fastest wave at its velocity, computed
     inside the run (``SimConfig(soil_time_step=True)``), so the predictions are continuous and
     differentiable in the constants; only the number of steps is static, sized for a ladder of
-    wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  It runs the
-    solver's default transfer on the radially graded grid (where the 4R container has room),
-    and rounds a flat nose's edge by ``flat_edge_fillet`` cells, which vanishes with the cell.
-    Both constants come from verification runs, not from data: ``cfl`` 0.5 is the longest step
-    that keeps the flat nose's overshooting impact within the CFL limit (``benchmarks/
-    time_step.py --parts cfl``); the quarter-cell fillet takes the flat nose at 276 m/s from 4
-    and 7 cells/R closest to the sharp edge at 16 (``benchmarks/convergence.py --fillets``).
+    wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  It runs APIC
+    on the uniform grid, as its twin data were made (docs/calibration.md says why not the
+    solver's default), and rounds a flat nose's edge by ``flat_edge_fillet`` cells, which
+    vanishes with the cell.  Both constants come from verification runs, not from data: ``cfl``
+    0.5 is the longest step that keeps the flat nose's overshooting impact within the CFL limit
+    (``benchmarks/time_step.py --parts cfl``); the half-cell fillet takes the flat nose at
+    276 m/s from 4 and 7 cells/R closest to the sharp edge at 16 (``convergence.py --fillets``).
 
     Args:
         resolution: cells per nose radius.
@@ -278,7 +277,8 @@ class MPMModel(Model):
         cfl: the step as a fraction of the CFL limit, in (0, 1] (default 0.5).
         flat_edge_fillet: the flat edge's radius in grid cells, in [0, resolution) (0: sharp).
         config_overrides: further ``SimConfig`` fields, e.g. ``dtype="float32"`` (1.5 x faster,
-            predictions within 4e-4; the fit stays float64) or ``transfer=jaxpen.APIC()``.
+            predictions within 4e-4; the fit stays float64) or ``transfer=jaxpen.FMPM(6,
+            affine=True)`` (the solver's default).
 
     Raises:
         ValueError: an argument outside its range.
@@ -291,7 +291,7 @@ class MPMModel(Model):
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
                  max_duration: float = 400e-6, batch_spread: float = 1.0,
                  wave_speed_ratio: float = 1.15, cfl: float = 0.5,
-                 flat_edge_fillet: float = 0.25, **config_overrides):
+                 flat_edge_fillet: float = 0.5, **config_overrides):
         from jaxpen import signals
         if not batch_spread >= 1.0:
             raise ValueError(f"batch_spread = {batch_spread!r} must be >= 1")
@@ -314,14 +314,11 @@ class MPMModel(Model):
         self.config_overrides = dict(config_overrides)
 
     def describe(self):
-        import jaxpen
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
                 "cfl": self.cfl, "time_step": "the trial soil's (soil_time_step)",
-                "flat_edge_fillet_cells": self.flat_edge_fillet,
-                "transfer": repr(jaxpen.SimConfig().transfer),
-                "radial_grading": repr(self._grading(0.01)),
+                "flat_edge_fillet_cells": self.flat_edge_fillet, "transfer": "APIC()",
                 **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
@@ -335,14 +332,6 @@ class MPMModel(Model):
         if nose_kind == "flat":  # (a zero fillet gives the sharp FlatNose)
             return rounded_flat_nose(radius, self.flat_edge_fillet * radius / self.resolution)
         return make_nose(nose_kind, radius, half_angle)
-
-    def _grading(self, radius: float):
-        """The radially graded grid (``jaxpen.RadialGrading()``) where the 4R container has
-        room for it at this resolution, else ``None`` (uniform)."""
-        import jaxpen
-        grading = jaxpen.RadialGrading()
-        fits = not grading.problems(radius, radius / self.resolution, 4.0 * radius)
-        return grading if fits else None
 
     def duration(self, nose, velocity: float) -> float:
         """Simulated time a test at ``velocity`` (m/s) needs, s."""
@@ -429,7 +418,9 @@ class MPMModel(Model):
                   duration=duration, max_velocity=v_max, wave_speed=wave_speed, cfl=self.cfl,
                   soil_time_step=wave_speed is not None,
                   soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h),
-                  container_radius=4.0 * radius, radial_grading=self._grading(radius))
+                  container_radius=4.0 * radius,
+                  # the transfer and grid its bundled twin data were made with (class docstring)
+                  transfer=jaxpen.APIC())
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
         if "output_interval" in self.config_overrides or config.dt is not None:
@@ -548,7 +539,6 @@ class ExtrapolatedModel(Model):
         return f"{self.family}{self.coarse.resolution}-{self.fine.resolution}-to-{target}"
 
     def describe(self):
-        import jaxpen
         return {"name": self.name, "family": self.family, "coarse": self.coarse.describe(),
                 "fine": self.fine.describe(), "order": self.order,
                 "alternative_order": self.alternative_order,

@@ -6,7 +6,7 @@ multiplicative Gaussian noise of ``--noise`` (default 4 %) from a fixed seed, th
 column set to the same relative level.  Every row's ``source`` says ``synthetic-<model>-twin``.
 
     python scripts/make_twin_data.py --resolution 16   # MPM -> twin.csv (the demo's data;
-                                                       # 1453 s on 2 cores)
+                                                       # 901 s on 2 cores)
     python scripts/make_twin_data.py --model analytic  # surrogate -> twin_analytic.csv
 
 ``twin.csv`` (MPM, the data of ``make demo``): flat, hemisphere and 30° cone (R = 1 cm) at
@@ -61,10 +61,11 @@ def make(model_name="mpm", resolution=8, noise=0.04, seed=7, velocities=VELOCITI
     if rel_uncertainty is None:
         rel_uncertainty = noise if noise > 0 else 0.04
     params = SandParams() if params is None else params
-    # The twin's runs step at a divisor of the 1 µs output interval (the fitted model steps at
-    # its exact fraction of the CFL limit): the default transfer's forces hardly depend on the
-    # step (<= 3 % from cfl 0.5 to 0.1).  Its flat nose has the sharp edge, the continuum's (the
-    # fitted model rounds it by a quarter cell, which vanishes with the cell).
+    # The bundled twin.csv was made with the step rounded down to a divisor of the 1 µs output
+    # interval (before the MPM model stepped at its exact fraction of the CFL limit); keeping
+    # that rule keeps the file reproducible.  At 16 cells per radius the rule matters little: a
+    # step 1.8 x longer moves the forces by at most 3.6 %, within the data's 4 % uncertainty.
+    # Likewise its flat nose has the sharp edge (the fit's model rounds it by half a cell).
     extra = {"output_interval": 1e-6, "flat_edge_fillet": 0.0} if model_name == "mpm" else {}
     model = make_model(model_name, resolution=resolution if model_name == "mpm" else None,
                        **extra)

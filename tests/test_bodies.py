@@ -91,13 +91,13 @@ def test_rounded_flat_nose():
             rounded_flat_nose(R, bad)
 
 
-def test_the_calibration_model_rounds_the_flat_edge_by_a_quarter_cell():
+def test_the_calibration_model_rounds_the_flat_edge_by_half_a_cell():
     import calibrate
     from jaxpen.bodies import Profile
     model = calibrate.MPMModel(resolution=4)
     nose = model.nose("flat", 0.0, 0.01)
-    assert isinstance(nose, Profile) and nose.length == pytest.approx(0.25 * 0.01 / 4)
-    assert model.describe()["flat_edge_fillet_cells"] == 0.25
+    assert isinstance(nose, Profile) and nose.length == pytest.approx(0.5 * 0.01 / 4)
+    assert model.describe()["flat_edge_fillet_cells"] == 0.5
     assert isinstance(calibrate.MPMModel(resolution=4, flat_edge_fillet=0).nose("flat", 0.0, 0.01),
                       jaxpen.FlatNose)
     assert isinstance(model.nose("hemisphere", 0.0, 0.01), jaxpen.Hemisphere)

@@ -25,8 +25,8 @@ R = 0.01
 def test_each_velocity_runs_only_as_long_as_it_needs():
     assert calibrate.MPMModel().batch_spread == 1.0  # by default every velocity on its own
     model = calibrate.MPMModel(resolution=4, batch_spread=1.5)
-    nose = model.nose("flat", 0.0, R)  # its edge rounded by a quarter cell: length h/4
-    assert nose.length == pytest.approx(0.25 * R / 4)
+    nose = model.nose("flat", 0.0, R)  # its edge rounded by half a cell: length h/2
+    assert nose.length == pytest.approx(0.5 * R / 4)
     d = {v: model.duration(nose, v) for v in (100.0, 150.0, 400.0, 600.0)}
     # the window ends after nose length + 2 diameters of travel; 10 % margin
     assert d[400.0] == pytest.approx(1.1 * (nose.length + 4 * R) / 400.0)
