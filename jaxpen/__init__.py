@@ -11,8 +11,8 @@ The public API; everything else lives in private or topical modules:
   :class:`Result`; presets of the paper's experiments in :mod:`jaxpen.problems`;
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
   :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.mpm.contact`;
-* particle-grid transfers (``SimConfig(transfer=...)``): :class:`APIC` (default),
-  :class:`PICFLIP`, :class:`FMPM`, and :class:`BodyCut` (``SimConfig(body_cut=...)``),
+* particle-grid transfers (``SimConfig(transfer=...)``): :class:`FMPM` (default
+  ``FMPM(6, affine=True)``), :class:`APIC`, :class:`PICFLIP`, and :class:`BodyCut` (``SimConfig(body_cut=...)``),
   :mod:`jaxpen.mpm.transfer_schemes`; a radially graded grid :class:`RadialGrading`
   (``SimConfig(radial_grading=...)``, :mod:`jaxpen.mpm.grid`);
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
