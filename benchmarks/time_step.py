@@ -11,9 +11,9 @@ The study of ``benchmarks/README.md`` ("The time step"), in six parts:
 * ``transfers``: the same case at cfl 0.5 and 0.1 with each particle-grid transfer
   (``SimConfig(transfer=...)``): which of them removes the dependence on the step.
 * ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).
-* ``cfl``: the largest CFL number a flat nose at 400 m/s reaches (the calibration model as it is), as a multiple of the step's
-  ``cfl``, at several resolutions: the step's wave-speed bound (the relief wave behind a 1D
-  piston shock) does not hold, and by how much.
+* ``cfl``: the largest CFL number a flat nose at 400 m/s reaches (the calibration model as it
+  is), as a multiple of the step's ``cfl``, at several resolutions: the step's wave-speed bound
+  (the relief wave behind a 1D piston shock) does not hold, and by how much.
 * ``monitor``: the soft constants of ``cfl`` at steps on both sides of the limit, with the
   default transfer on the graded grid: whether the runs the monitor passes are stable and those
   it flags are not.
@@ -72,7 +72,8 @@ APIC_UNIFORM = dict(transfer=jaxpen.APIC(), radial_grading=None)
 
 #: the solver's default transfer on the graded grid, where the particle monitor flagged stable
 #: runs (the monitor part)
-DEFAULT_GRADED = dict(transfer=jaxpen.SimConfig().transfer, radial_grading=jaxpen.RadialGrading())
+DEFAULT_GRADED = dict(transfer=jaxpen.SimConfig().transfer,
+                      radial_grading=jaxpen.RadialGrading())
 
 
 def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
@@ -153,8 +154,9 @@ def part_cfl():
 
 def part_monitor():
     print("\nthe stability monitor against the runs: flat nose at 400 m/s, the soft constants of "
-          "cfl, calibration model with the default transfer on the graded grid; largest CFL number, NaN, peak / quasi-steady force (kN), "
-          "range of the 1 µs samples after 20 µs (kN)")
+          "cfl, calibration model with the default transfer on the graded grid; largest CFL "
+          "number, NaN, peak / quasi-steady force (kN), range of the 1 µs samples after 20 µs "
+          "(kN)")
     soft = PAPER.replace(n=1.668, A=221.1, alpha=0.3823)
     for n, cfls in ((7, (0.19, 0.5, 0.9, 1.2)), (16, (0.19, 0.5))):
         for cfl in cfls:

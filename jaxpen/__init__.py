@@ -12,9 +12,9 @@ The public API; everything else lives in private or topical modules:
 * body-soil contact (``SimConfig(contact=...)``): :class:`ParticlePenalty` (default),
   :class:`NodeBandContact`, :class:`ParticleDetectedNodeContact`, :mod:`jaxpen.mpm.contact`;
 * particle-grid transfers (``SimConfig(transfer=...)``): :class:`FMPM` (default
-  ``FMPM(6, affine=True)``), :class:`APIC`, :class:`PICFLIP`, and :class:`BodyCut` (``SimConfig(body_cut=...)``),
-  :mod:`jaxpen.mpm.transfer_schemes`; a radially graded grid :class:`RadialGrading`
-  (``SimConfig(radial_grading=...)``, :mod:`jaxpen.mpm.grid`);
+  ``FMPM(6, affine=True)``), :class:`APIC`, :class:`PICFLIP`, and :class:`BodyCut`
+  (``SimConfig(body_cut=...)``), :mod:`jaxpen.mpm.transfer_schemes`; a radially graded grid
+  :class:`RadialGrading` (``SimConfig(radial_grading=...)``, :mod:`jaxpen.mpm.grid`);
 * resolution studies: :mod:`jaxpen.convergence` (Richardson extrapolation, observed order);
 * force signals: :mod:`jaxpen.signals`; the verification references (:mod:`jaxpen.reference`):
   analytic relations and the exact shock :mod:`jaxpen.analytic`, the 1D column

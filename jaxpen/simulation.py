@@ -106,8 +106,8 @@ class Result(eqx.Module):
         contact_pressure: contact-pressure profile, a :class:`ContactPressure`
             (``None``: ``config.outputs.pressure_bins == 0``).
         max_cfl: largest CFL number ``(c + |v|) dt / h_min`` reached over each interval, ``c``
-            the sound speed of the particles that carry stress (a stress-free one counts
-            its speed ``|v|`` alone).
+            the grid's sound speed at each particle: its nodes' mass-weighted rms sound speed
+            of the particles that carry stress, read back at the particle.
         total_mass: soil mass on the grid at ``t`` (full circle), kg.
         soil_momentum: axial momentum of the soil at ``t`` (full circle), kg·m/s.
         has_nan: a NaN appeared by ``t`` (bool).

@@ -274,8 +274,8 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     # several times their neighbours' without making the grid unstable
     # (benchmarks/README.md, "Particle-grid transfers").  A stress-free particle (no pressure,
     # no strength: a splash grain far below its initial density, where sqrt(4G/3rho) would
-    # read km/s) carries no wave at all.
-    # Read back at the particles (a nearly empty node's own velocity means nothing).
+    # read km/s) carries no wave at all.  The speed is read back at the particles and added to
+    # theirs: a nearly empty node's own velocity means nothing.
     carries = (p_new > 0) | (params.yield_shear_stress(p_new) > 0)
     c2 = jnp.where(carries, c**2, 0.0)
     ones = jnp.ones((1,), dtype)

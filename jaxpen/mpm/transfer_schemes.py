@@ -103,12 +103,6 @@ class PICFLIP(AbstractTransfer):
     affine: bool = eqx.field(static=True, default=False, init=False)
 
     @property
-    def round_trips(self) -> int:
-        """Particle → grid → particle round trips per step: 1, ``order`` for :class:`FMPM` (each
-        one past the first costs about a fifth of an APIC step, ``jaxpen.validation``)."""
-        return 1
-
-    @property
     def needs_start_velocity(self) -> bool:
         return self.flip > 0.0
 
