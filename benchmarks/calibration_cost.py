@@ -20,6 +20,8 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
     .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7
     .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7 --default-transfer \
         --data calibrate/data/twin_fmpm.csv
+    .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7 --target inf \
+        --data calibrate/data/continuum_twin.csv
 """
 
 from __future__ import annotations
@@ -81,8 +83,11 @@ def main():
     ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
     ap.add_argument("--truth-chi2", metavar="N1,N2",
                     help="only the χ² of the data at the true constants (the paper's sand): each "
-                         "resolution alone and the pair extrapolated to the data's 16 cells/R "
-                         "at orders 1 and 2, as the demo's working model")
+                         "resolution alone and the pair extrapolated to --target at orders 1 "
+                         "and 2, as the demo's working model")
+    ap.add_argument("--target", default="16",
+                    help="--truth-chi2: cells per radius the pair is extrapolated to, or inf "
+                         "(the continuum: continuum_twin.csv); default 16, twin.csv's")
     ap.add_argument("--default-transfer", action="store_true",
                     help="--truth-chi2 with the solver's default transfer on the graded grid "
                          "(with --data calibrate/data/twin_fmpm.csv, the data it made)")
@@ -91,7 +96,9 @@ def main():
     if a.truth_chi2:
         overrides = ({"transfer": jaxpen.SimConfig().transfer,
                       "radial_grading": jaxpen.RadialGrading()} if a.default_transfer else {})
-        return truth_chi2(tests, tuple(int(c) for c in a.truth_chi2.split(",")), overrides)
+        target = None if a.target == "inf" else float(a.target)
+        return truth_chi2(tests, tuple(int(c) for c in a.truth_chi2.split(",")), overrides,
+                          target)
     params = jaxpen.SandParams()
     free = tuple(a.free.split(","))
     print(f"device {jax.devices()[0]}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
@@ -125,11 +132,11 @@ def main():
             _identify(tests, model, key, params)
 
 
-def truth_chi2(tests, pair, overrides=None):
+def truth_chi2(tests, pair, overrides=None, target=16.0):
     """χ² = Σ ((data − model) / uncertainty)² at the true constants, for each resolution of the
-    pair alone and for the pair extrapolated to the data's resolution at orders 1 and 2 (the
-    demo's working model at its assumed order and at the alternative)."""
-    from calibrate.demo import DATA_RESOLUTION
+    pair alone and for the pair extrapolated to ``target`` cells per radius (``None``: the
+    continuum) at orders 1 and 2 (the demo's working model at its assumed order and at the
+    alternative)."""
     truth = jaxpen.SandParams()
     print(f"χ² of {len(tests)} rows of {os.path.basename(tests.path or 'data')} at the truth, "
           f"load average {os.getloadavg()[0]:.2f}")
@@ -141,8 +148,9 @@ def truth_chi2(tests, pair, overrides=None):
         print(f"  mpm{c}: {time.perf_counter() - t:.0f} s", flush=True)
     coarse, fine = (preds[f"mpm{c}"] for c in pair)
     for order in (1.0, 2.0):
-        w = calibrate.richardson_weight(pair[0], pair[1], order, DATA_RESOLUTION)
-        name = f"{pair[0]},{pair[1]} to {DATA_RESOLUTION}, order {order:g}"
+        w = calibrate.richardson_weight(pair[0], pair[1], order, target)
+        name = f"{pair[0]},{pair[1]} to {'inf' if target is None else f'{target:g}'}, " \
+            f"order {order:g}"
         preds[name] = fine + w * (fine - coarse)
     for name, pred in preds.items():
         r = (tests.values - pred) / tests.uncertainties

@@ -21,7 +21,8 @@ turn, the finest last, from one ``jacfwd`` at the coarsest, then Broyden-updated
 ``--jacobian`` gives every MPM stage one kind instead; with ``--optimizer adam`` or ``lbfgs``
 every stage takes the gradient.  The table gives every constant's
 statistical error and its discretisation uncertainty (extrapolated: how much the answer depends
-on the assumed order; otherwise the shift between the two finest resolutions).  ``--max-iter``
+on the assumed order, or with ``--check-resolution N`` what the pair of the finest resolution
+and N changes, whichever is larger; otherwise the shift between the two finest resolutions).  ``--max-iter``
 is the MPM stages' iterations in all, split over them in proportion to their default budgets (5
 for the extrapolated stage, 4 for each coarser one, 3 for the finest of a plain chain: by
 default 5); the surrogate's are extra.  Every iteration prints its time and the time left;
@@ -97,6 +98,12 @@ def _parser():
     p.add_argument("--order", type=num(0, 10, lo_open=True),
                    help="assumed order of convergence of the extrapolation (model mpm "
                         "only; default 1)")
+    p.add_argument("--check-resolution", metavar="N", type=num(1, 64, integer=True),
+                   help="one more run of every test at N cells per radius (finer than the "
+                        "finest --resolution) at the extrapolated answer: the second "
+                        "extrapolation pair of the discretisation uncertainty, which is then "
+                        "the larger of its shift and the assumed order's (model mpm, "
+                        "extrapolated only; default none; make demo uses 10)")
     p.add_argument("--jacobian", choices=("exact", "broyden", "difference"),
                    help="every MPM stage: jacfwd at every accepted point (exact: an iteration "
                         "costs 1 + (number of free constants) forward runs), or one at the "
@@ -244,7 +251,8 @@ def _option_problems(args):
                             ("--jacobian", args.jacobian), ("--dtype", args.dtype),
                             ("--extrapolate", args.extrapolate),
                             ("--no-extrapolate", args.no_extrapolate or None),
-                            ("--order", args.order), ("--time-budget", args.time_budget)):
+                            ("--order", args.order), ("--time-budget", args.time_budget),
+                            ("--check-resolution", args.check_resolution)):
             if value is not None:
                 problems.append(f"{flag} applies to --model mpm only (got --model {args.model}); "
                                 "drop it")
@@ -262,6 +270,12 @@ def _option_problems(args):
         elif args.order is not None and _mpm_target(args) is None:
             problems.append("--order applies to an extrapolated fit only (two resolutions or "
                             "more, without --no-extrapolate); drop it")
+        elif args.check_resolution is not None and _mpm_target(args) is None:
+            problems.append("--check-resolution applies to an extrapolated fit only (two "
+                            "resolutions or more, without --no-extrapolate); drop it")
+        elif args.check_resolution is not None and not args.check_resolution > res[-1]:
+            problems.append(f"--check-resolution {args.check_resolution} is not finer than the "
+                            f"finest resolution {res[-1]}; give a larger N")
         n_stages = len(res) - 1 if _mpm_target(args) is not None else len(res)
         if args.max_iter is not None and 0 < args.max_iter < n_stages:
             problems.append(f"--max-iter {args.max_iter} is fewer than the {n_stages} MPM "
@@ -311,8 +325,9 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
     ``jacfwd`` counts as 1 + k evaluations for k free constants, in place of the start's (and
     with ``jacobian="exact"`` of every iteration's); forward differences add k + 1 evaluations
     of their model (the working stage's coarser resolution), an extrapolated stage one coarse
-    evaluation at its answer (:func:`calibrate.stages.extrapolation_check`), and a stage with
-    ``jacobian_at_answer`` k more of its own there."""
+    evaluation at its answer (:func:`calibrate.stages.extrapolation_check`) and one of its
+    check model if it has one, and a stage with ``jacobian_at_answer`` k more of its own
+    there."""
     k = len(free)
     groups, tangents = {}, {}  # per MPMModel: its groups; the most tangents a stage runs it with
 
@@ -349,6 +364,9 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
             how = f"differences of {source.label}, then Broyden"
         if hasattr(stage.model, "coarse"):  # the coarse run at the answer (the order check)
             counts.append((evaluation(stage.model.coarse, rows), 1))
+        if stage.check_model is not None:  # the second pair's finer run at the answer
+            counts.append((evaluation(stage.check_model, rows), 1))
+            how += f", {stage.check_model.resolution} cells/R at the answer"
         if stage.jacobian_at_answer and stage.jacobian != "exact":  # the errors' differences
             counts.append((one, k))
             how += ", differences at the answer"
@@ -443,6 +461,7 @@ def _fit(args, compilations) -> int:
             mpm = mpm_chain(args.resolution or MPM_RESOLUTIONS, target=_mpm_target(args),
                             order=args.order or 1.0, dtype=args.dtype or "float32",
                             max_iter=args.max_iter, max_duration=args.max_duration,
+                            check_resolution=args.check_resolution,
                             jacobian=args.jacobian or (None if args.optimizer == "lm"
                                                        else "exact"))
             _mpm_cost(mpm, tests, free, args.force, base,

@@ -1,24 +1,34 @@
 """`make demo`: calibration through the MPM solver on synthetic data (a twin experiment), with
 both uncertainties of every constant.
 
-The data, ``calibrate/data/twin.csv`` (SYNTHETIC, NOT measurements): flat, hemisphere and 30°
-cone noses (R = 1 cm) at 200, 300 and 400 m/s, peak and quasi-steady forces (the cone: peak
-force and drag coefficient), made by the solver at 16 cells per radius with the paper's
-constants and 4 % noise.  The demo fits n, A and alpha, the directions these data determine best
-(``benchmarks/calibration_cost.py --identify``), and holds M, B and G at the paper's values, here
-the truth.  From a start 30 % off, two stages (:mod:`calibrate.stages`):
+The data (SYNTHETIC, NOT measurements): flat, hemisphere and 30° cone noses (R = 1 cm) at 200,
+300 and 400 m/s, peak and quasi-steady forces (the cone: peak force and drag coefficient), at
+the paper's constants with 4 % noise.  By default (``--data continuum``) they are
+``calibrate/data/continuum_twin.csv``: the solver's default transfer on its graded grid at 8, 12
+and 16 cells per radius extrapolated to zero cell size, their uncertainty the noise and that
+extrapolation's own in quadrature (``scripts/make_continuum_twin.py``): data that the fitted
+model (APIC on the uniform grid, 4 and 7 cells/R) did not make, fitted as measurements are, to
+the continuum.  ``--data twin`` fits ``twin.csv`` instead, the fitted model's own solver at 16
+cells per radius, extrapolated to 16 (the twin-experiment path).  The demo fits n, A and alpha,
+the directions these data determine best (``benchmarks/calibration_cost.py --identify``), and
+holds M, B and G at the paper's values, here the truth.  From a start 30 % off, two stages
+(:mod:`calibrate.stages`):
 
 1. the analytic surrogate (seconds), on the rows it can predict;
-2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's 16
+2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's resolution
    (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
    forward differences at 4 cells per radius, then Broyden-updated, five iterations at most;
-   the standard errors then come from forward differences of this model at the answer
+   the standard errors then come from forward differences of this model at the answer, and
+   one run at ``--check-resolution`` (default 10) cells per radius there gives the pair 7, 10
+   whose extrapolation is the second estimate of the discretisation uncertainty
    (:func:`calibrate.stages.mpm_chain`, which builds ``jaxpen-calibrate --model mpm``'s
    chain too).
 
 Then, unless ``--no-blind``, the working model fits the flat and hemisphere rows alone (from
 the answer and Jacobian of the fit of every row: the optimum does not depend on the start) and
-predicts the cone rows it never saw (:func:`calibrate.predict_held_out`).
+predicts the cone rows it never saw (:func:`calibrate.predict_held_out`).  ``--profile``
+evaluates the loss along the answer's least-determined direction (:mod:`calibrate.profile`),
+``--one-more`` runs one more iteration to show how stable the uncertainties are.
 
 ``--no-extrapolate`` fits 4, then 7 cells per radius alone; ``--model analytic`` fits the
 surrogate to its own twin (``twin_analytic.csv``, about a minute).  MPM runs in float32
@@ -34,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 
@@ -56,8 +67,11 @@ OFFSETS = (1.3, 0.7, 1.3, 0.7, 1.3, 0.7)  # start = true × these (30 % off)
 #: alpha: the quasi-steady forces; A: the peaks); M is not determined by these data, B and G are
 #: (weaker) but held to keep the demo within 10 minutes (docs/calibration.md)
 MPM_FREE = ("n", "A", "alpha")
-#: the resolution (cells per radius) the bundled twin data were made at (twin.csv's header)
-DATA_RESOLUTION = 16
+#: per ``--data``: the file, and the resolution it stands for (cells per radius; None: the
+#: continuum) that the working stage extrapolates to
+DATA = {"continuum": ("continuum_twin.csv", None), "twin": ("twin.csv", 16)}
+#: the finer resolution of the second extrapolation pair, cells per radius
+CHECK_RESOLUTION = 10
 #: the order of convergence the extrapolation assumes (see the module docstring)
 DEMO_ORDER = 2.0
 #: the nose whose rows the blind fit leaves out and predicts, and that fit's iterations
@@ -81,8 +95,11 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     t0 = time.perf_counter()
     true_params = SandParams()
     soil_summary(true_params)
-    path = calibrate.data_path("twin.csv")
+    name, data_resolution = DATA[a.data]
+    path = calibrate.data_path(name)
     tests = calibrate.load_tests(path)
+    where = ("the continuum" if data_resolution is None
+             else f"{data_resolution} cells/R, the resolution of the data")
     true = {k: float(getattr(true_params, k)) for k in MPM_FREE}
     start = {k: true[k] * OFFSETS[FREE.index(k)] for k in MPM_FREE}
     print(f"\nTwin experiment: {len(tests)} rows of SYNTHETIC data from {os.path.basename(path)}")
@@ -95,11 +112,12 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     if a.extrapolate and len(a.resolutions) >= 2:
         n1, n2 = a.resolutions[-2:]
         coarse = "".join(f"MPM at {c} cells/R; " for c in a.resolutions[:-2])
+        check = (f"; one run at {a.check_resolution} cells/R at the answer"
+                 if a.check_resolution else "")
         print(f"Stages: analytic surrogate; {coarse}then MPM at {n1} and {n2} cells/R "
-              f"extrapolated to {DATA_RESOLUTION} cells/R, the resolution of the data, assuming "
-              f"order {a.order:g} ({a.dtype} runs; its Jacobian by forward differences at its "
-              "start, then Broyden updates); each from the previous answer; start 30 % off the "
-              "truth\n")
+              f"extrapolated to {where}, assuming order {a.order:g} ({a.dtype} runs; its "
+              "Jacobian by forward differences at its start, then Broyden updates"
+              f"{check}); each from the previous answer; start 30 % off the truth\n")
     else:
         print("Stages: analytic surrogate, then MPM at "
               + " and ".join(f"{c} cells/R" for c in a.resolutions)
@@ -108,9 +126,11 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     # MPM stage takes one Jacobian (jacfwd) at its start, or inherits the previous stage's, and
     # updates it by Broyden's rule: an iteration is one forward evaluation of the nine tests.
     stages = [calibrate.Stage(calibrate.AnalyticModel(), max_iter=SURROGATE_BUDGET)]
-    target = DATA_RESOLUTION if a.extrapolate and len(a.resolutions) >= 2 else None
+    extrapolated = a.extrapolate and len(a.resolutions) >= 2
+    target = (math.inf if data_resolution is None else data_resolution) if extrapolated else None
     stages += mpm_chain(a.resolutions, target=target, order=a.order, dtype=a.dtype,
-                        max_iter=a.max_iter)
+                        max_iter=a.max_iter,
+                        check_resolution=(a.check_resolution or None) if extrapolated else None)
     staged = calibrate.fit_stages(tests, stages, free=MPM_FREE, start=start, base=true_params,
                                   state_dir=a.out, resume=a.resume, progress=not a.no_progress,
                                   ftol=1e-3, xtol=1e-3, gtol=1e-6)
@@ -131,6 +151,13 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     if final.undetermined:
         print("not determined by these data: " + "; ".join(d["direction"]
                                                            for d in final.undetermined))
+    profile = more = None
+    if a.profile:
+        from calibrate.profile import loss_profile
+        print("\nLoss profile along the least-determined direction of the answer", flush=True)
+        profile = loss_profile(used, model, final, progress=not a.no_progress, out_dir=a.out)
+    if a.one_more:
+        more = _one_more_iteration(used, model, final, true_params, a)
     blind = None
     if a.blind:
         # The working model fitted without the cone rows, which it then predicts: rows a fit
@@ -162,6 +189,15 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
                           if final.stderr_broyden.get(n) is not None) + ")")
     print(f"{len(inside)} of {len(MPM_FREE)} fitted constants lie within their combined "
           "uncertainty of the truth")
+    if profile is not None:
+        print("\n" + profile.summary())
+        print(f"  figure: {os.path.join(a.out, 'loss_profile.png')}")
+    if more is not None:
+        change = {n: more.stderr[n] / final.stderr[n] - 1.0 for n in MPM_FREE
+                  if final.stderr.get(n) and more.stderr.get(n)}
+        print("\nOne iteration more: " + ", ".join(
+            f"{n} = {more.params[n]:.4g} ± {more.stderr[n]:.2g} ({change[n]:+.1%} in its "
+            "stat. err)" for n in change) + f"; largest change {max(map(abs, change.values())):.1%}")
     if blind is not None:
         b = blind.fit
         print(f"\nBlind: fitted without the {BLIND_NOSE} rows, "
@@ -173,6 +209,18 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
               "(pred. err: the constants' standard errors propagated)")
     print(report_line(a.out, not a.no_plots))
     return 0
+
+
+def _one_more_iteration(used, model, final, base, a):
+    """The stability check of the uncertainties: one more iteration of the working model from
+    the answer and its Jacobian, with its errors from differences at the new answer."""
+    import calibrate
+    print("\nOne iteration more, from the answer, its errors from differences there", flush=True)
+    return calibrate.fit(used, model, free=MPM_FREE, start=final.params, base=base,
+                         max_iter=1, jacobian="broyden", initial_jacobian=final.jacobian_u,
+                         jacobian_at_answer=True, state_dir=os.path.join(a.out, "one_more"),
+                         resume=a.resume, progress=not a.no_progress, ftol=1e-3, xtol=1e-3,
+                         gtol=1e-6)
 
 
 def main(argv=None) -> int:
@@ -192,11 +240,22 @@ def main(argv=None) -> int:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),
                    help="precision of the MPM runs (default float32: 1.5 x faster, forces as "
                         "float64's to 4e-4; the fit itself is float64 either way)")
+    p.add_argument("--data", default="continuum", choices=tuple(DATA),
+                   help="continuum: continuum_twin.csv, the default transfer's graded runs "
+                        "extrapolated to zero cell size, fitted extrapolated to the continuum "
+                        "(default); twin: twin.csv, the fitted model's own solver at 16 "
+                        "cells/R, fitted extrapolated to 16")
     p.add_argument("--extrapolate", action=argparse.BooleanOptionalAction, default=True,
                    help="the working stage fits the two finest resolutions Richardson-"
-                        "extrapolated to the data's resolution (16 cells/R), the coarse stage "
-                        "only taking the Jacobian (default); --no-extrapolate: the finest alone, "
-                        "after a fitted coarse stage")
+                        "extrapolated to the data's resolution (the continuum, or 16 cells/R "
+                        "for --data twin), the coarse stage only taking the Jacobian "
+                        "(default); --no-extrapolate: the finest alone, after a fitted coarse "
+                        "stage")
+    p.add_argument("--check-resolution", type=int, default=CHECK_RESOLUTION,
+                   help="cells per radius of one more run of every test at the extrapolated "
+                        "answer, whose pair with the finest resolution is the second estimate "
+                        f"of the discretisation uncertainty (default {CHECK_RESOLUTION}; 0: "
+                        "none)")
     p.add_argument("--order", type=float, default=DEMO_ORDER,
                    help="the extrapolation's assumed order of convergence (default 2: the "
                         "hemisphere's and cone's between 4 and 7 cells/R; the discretisation "
@@ -208,6 +267,13 @@ def main(argv=None) -> int:
     p.add_argument("--blind", action=argparse.BooleanOptionalAction, default=True,
                    help=f"also fit without the {BLIND_NOSE} rows and predict them (default; "
                         "--no-blind: the fit of every row alone)")
+    p.add_argument("--profile", action="store_true",
+                   help="also evaluate the loss at 1, 2 and 3 standard errors either way along "
+                        "the least-determined direction of the answer (six runs of the "
+                        "working model; loss_profile.png in --out)")
+    p.add_argument("--one-more", action="store_true",
+                   help="also run one more iteration from the answer and report how much the "
+                        "standard errors change (the stability of the uncertainties)")
     p.add_argument("--no-cache", action="store_true",
                    help="compile every program afresh, without JAX's persistent compilation "
                         "cache (default: in $JAXPEN_CACHE_DIR, else .cache/jax; "

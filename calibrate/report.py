@@ -119,6 +119,14 @@ def _extrapolation_notes(staged, check, free) -> list[str]:
              f"the extrapolation moved the constants from what {n2} cells/R alone would fit by "
              "about (linearised) "
              + ", ".join(f"{n} {_fmt(check['fine_alone_shift'].get(n), 2)}" for n in free)]
+    if check.get("pair_shift"):
+        n3 = check["pair"][1]
+        _, pair_text, pair_worst = _moves(check, "pair_change")
+        lines.append(f"second estimate: the pair {n2}, {n3} cells/R extrapolated at the same "
+                     f"order moves the predictions by {pair_text} data uncertainties (most: "
+                     f"{pair_worst}) and the constants by (linearised) "
+                     + ", ".join(f"{n} {_fmt(check['pair_shift'].get(n), 2)}" for n in free)
+                     + "; discr. err is the larger of the two estimates")
     _, change, _ = _moves(check, "prediction_change")
     order, order_text, worst = _moves(check, "order_change")
     lines.append(f"from {n1} to {n2} cells/R the predictions move by {change} data "

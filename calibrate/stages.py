@@ -13,7 +13,8 @@ standard error of the last stage) and a *discretisation* one that more data do n
 larger of the shift of the fitted value between the two finest resolutions and its linearised
 shift where both ran (:func:`resolution_check`), since a fit stopped by its budget or held on
 the edge of the usable soils understates the former.  For an extrapolated last stage it is how
-much the answer depends on the assumed order (:func:`extrapolation_check`).  The two are combined
+much the answer depends on the assumed order, or what a finer pair of resolutions changes,
+whichever is larger (:func:`extrapolation_check`).  The two are combined
 in quadrature; the reasoning is in docs/calibration.md.  Every stage saves its state in
 ``<state_dir>/stage<k>-<model>`` after every iteration and ``<state_dir>/stages.json`` records
 the finished ones, so ``resume=True`` continues where the chain stopped.
@@ -37,7 +38,7 @@ from .console import trial_events
 from .data import TestSet
 from .fit import MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
-from .model import Model
+from .model import Model, richardson_weight
 
 __all__ = ["Stage", "StagedFit", "fit_stages", "mpm_chain", "split_budget", "MPM_RESOLUTIONS"]
 
@@ -72,6 +73,11 @@ class Stage:
     #: the standard errors from forward differences of the model at the answer, not from the
     #: updated Jacobian (``calibrate.fit(jacobian_at_answer=True)``; the last MPM stage's)
     jacobian_at_answer: bool = False
+    #: an extrapolated stage only: a resolution finer than its fine one, run once at the
+    #: answer, so that the fine one and it give a second extrapolation, whose answer's distance
+    #: from this one's is a second estimate of the discretisation uncertainty
+    #: (:func:`extrapolation_check`)
+    check_model: Model | None = None
 
     @property
     def name(self) -> str:
@@ -100,7 +106,7 @@ class StagedFit:
         resolution_check: :func:`resolution_check` of the chain (how far the finer resolution
             moves every prediction, and the linearised shift; ``"kind": "resolutions"``), or
             for an extrapolated last stage :func:`extrapolation_check` (``"kind":
-            "extrapolated"``; its ``linearised_shift`` is then the discretisation
+            "extrapolated"``; its ``discretisation`` is then the discretisation
             uncertainty), or ``None``.
         extrapolated: ``{name: x(N2) + (x(N2) - x(N1)) N1 / (N2 - N1)}``, the first-order
             Richardson value of each constant from the same two stages (``None`` without them,
@@ -169,7 +175,8 @@ def split_budget(total: int, budgets: Sequence[int]) -> list[int]:
 
 def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | None = None,
               order: float = 1.0, dtype: str | None = "float32", max_iter: int | None = None,
-              max_duration: float | None = None, jacobian: str | None = None) -> list:
+              max_duration: float | None = None, jacobian: str | None = None,
+              check_resolution: int | None = None) -> list:
     """The MPM stages of a chain, coarse to fine (``make demo``'s and ``jaxpen-calibrate
     --model mpm``'s).
 
@@ -193,11 +200,16 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
         max_duration: longest simulated time per test, s (``None``: the model's default).
         jacobian: ``None``: the kinds above; ``"exact"``, ``"broyden"`` or ``"difference"``:
             that kind at every stage (differences of the stage's own model).
+        check_resolution: with a ``target``, cells per radius of one more run of every test
+            at the working stage's answer, finer than the finest resolution: the second
+            extrapolation pair of the discretisation uncertainty (``Stage.check_model``);
+            ``None``: none.
 
     Raises:
         ValueError: no resolution, not increasing, a target without two resolutions or not
-            finer than the finest, an unknown Jacobian kind, or ``max_iter`` below the number
-            of stages (but 0).
+            finer than the finest, a check resolution without a target or not finer than the
+            finest, an unknown Jacobian kind, or ``max_iter`` below the number of stages
+            (but 0).
     """
     from .model import ExtrapolatedModel, MPMModel
     resolutions = tuple(int(c) for c in resolutions)
@@ -209,6 +221,11 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
     if dtype is not None:
         kw["dtype"] = dtype
     mpm = [MPMModel(resolution=c, **kw) for c in resolutions]
+    if check_resolution is not None and (target is None
+                                         or not int(check_resolution) > resolutions[-1]):
+        raise ValueError(f"check resolution {check_resolution}: it checks an extrapolated "
+                         "working stage (give a target) and must be finer than its finest "
+                         f"resolution {resolutions[-1]}")
     if target is not None:
         if len(mpm) < 2:
             raise ValueError(f"extrapolation needs two resolutions at least (got {resolutions})")
@@ -231,10 +248,13 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
     if jacobian is not None:
         kinds = [jacobian] * len(models)
     last = len(models) - 1
+    check = None if check_resolution is None else MPMModel(resolution=int(check_resolution),
+                                                           **kw)
     return [Stage(m, max_iter=n_it, jacobian=kind,
                   jacobian_model=(m.coarse if kind == "difference" and jacobian is None
                                   else None),
-                  jacobian_at_answer=k == last and kind != "exact")
+                  jacobian_at_answer=k == last and kind != "exact",
+                  check_model=check if k == last else None)
             for k, (m, n_it, kind) in enumerate(zip(models, budget, kinds))]
 
 
@@ -242,6 +262,8 @@ def _fingerprint(tests, stages, free, base):
     return {"data": tests.fingerprint(), "stages": [s.model.describe() for s in stages],
             "max_iter": [s.max_iter for s in stages], "free": list(free),
             "jacobian": [s.jacobian for s in stages],
+            "check": [None if s.check_model is None else s.check_model.describe()
+                      for s in stages],
             "base": base.to_dict()}
 
 
@@ -380,8 +402,13 @@ def extrapolation_check(stages: list, base: AbstractSoil,
     run, recorded as ``coarse_residuals`` by :func:`fit_stages`) give the fine model's,
     ``r_f = (r_e + w r_c) / (1 + w)``, and hence the extrapolation with another assumed order
     ``p'`` (the model's ``alternative_order``, weight ``alternative_weight``):
-    ``r_e' = r_f + w' (r_f - r_c)``.  How much the fitted constants depend on that assumption is the discretisation uncertainty: one Gauss–Newton step with the stage's
-    Jacobian (in ``u``), ``du = -J⁺ (r_e' - r_e)``.
+    ``r_e' = r_f + w' (r_f - r_c)``.  How much the fitted constants depend on that assumption
+    is one estimate of the discretisation uncertainty: one Gauss–Newton step with the stage's
+    Jacobian (in ``u``), ``du = -J⁺ (r_e' - r_e)``.  With the stage's ``check_model`` run at
+    the answer (``check_residuals``, a resolution ``N3`` finer than the fine one ``N2``), the
+    pair ``N2, N3`` gives a second extrapolation at the same order, and the same step to it
+    is the second estimate: what a finer pair would change, the part of the error that the
+    assumed form ``C N^-p`` misses.  The discretisation uncertainty is the larger of the two.
 
     Returns ``None`` when the last stage is not such a stage, else::
 
@@ -389,8 +416,12 @@ def extrapolation_check(stages: list, base: AbstractSoil,
          "orders": (p, p'), "rows": [label, ...],
          "prediction_change": [(model_N2 - model_N1) / uncertainty, ...],
          "order_change": [(extrapolation_p' - extrapolation_p) / uncertainty, ...],
-         "linearised_shift": {name: |dx|},        # from p to p': the discretisation uncertainty
-         "fine_alone_shift": {name: |dx|}}        # from the extrapolation to the fine model alone
+         "linearised_shift": {name: |dx|},        # from p to p'
+         "fine_alone_shift": {name: |dx|},        # from the extrapolation to the fine model alone
+         "pair": (N2, N3) or None,                # the check model's pair
+         "pair_change": [(extrapolation_N2,N3 - extrapolation_N1,N2) / uncertainty, ...],
+         "pair_shift": {name: |dx|},              # from the pair N1, N2 to N2, N3
+         "discretisation": {name: |dx|}}          # the larger shift: the uncertainty
 
     ``fine_alone_shift`` says how far the extrapolation moved the constants from what the
     finer resolution alone would fit (linearised the same way): what the extrapolation buys.
@@ -415,29 +446,44 @@ def extrapolation_check(stages: list, base: AbstractSoil,
     x = {n: float(v) for n, v in last["params"].items()}
     space = ParameterSpace(tuple(x), base, bounds)
     u = space.to_unconstrained(x)
+    order_shift = _linearised_step(J, r_alt - r_e, space, u)
     # r = (value - model) / uncertainty: a model change dF moves r by -dF / uncertainty
-    return {"kind": "extrapolated", "resolutions": (n1, n2),
-            "target_resolution": m.get("target_resolution"),
-            "orders": (float(m["order"]), float(m["alternative_order"])),
-            "rows": list(last.get("rows") or []),
-            "prediction_change": [float(c) for c in r_c - r_f],
-            "order_change": [float(c) for c in r_e - r_alt],
-            "linearised_shift": _linearised_step(J, r_alt - r_e, space, u),
-            "fine_alone_shift": _linearised_step(J, r_f - r_e, space, u)}
+    out = {"kind": "extrapolated", "resolutions": (n1, n2),
+           "target_resolution": m.get("target_resolution"),
+           "orders": (float(m["order"]), float(m["alternative_order"])),
+           "rows": list(last.get("rows") or []),
+           "prediction_change": [float(c) for c in r_c - r_f],
+           "order_change": [float(c) for c in r_e - r_alt],
+           "linearised_shift": order_shift,
+           "fine_alone_shift": _linearised_step(J, r_f - r_e, space, u),
+           "pair": None, "pair_change": None, "pair_shift": None,
+           "discretisation": dict(order_shift)}
+    r_3 = last.get("check_residuals")
+    n3 = (last.get("check_model") or {}).get("resolution")
+    if r_3 is not None and len(r_3) == len(r_e) and isinstance(n3, (int, float)) and n3 > n2:
+        r_3 = np.asarray(r_3, dtype=float)
+        if np.all(np.isfinite(r_3)):
+            w_pair = richardson_weight(n2, n3, float(m["order"]), m.get("target_resolution"))
+            r_pair = r_3 + w_pair * (r_3 - r_f)
+            pair_shift = _linearised_step(J, r_pair - r_e, space, u)
+            out.update(pair=(n2, n3), pair_change=[float(c) for c in r_e - r_pair],
+                       pair_shift=pair_shift,
+                       discretisation={n: max(d, pair_shift[n]) for n, d in order_shift.items()})
+    return out
 
 
-def _coarse_residuals(tests, stage: Stage, summary: dict, free, base, bounds) -> list | None:
-    """The residuals of an extrapolated stage's coarse model at the stage's answer (one coarse
-    run, usually through the compilation of the coarse stage before it)."""
+def _residuals_at_answer(tests, stage: Stage, model: Model, summary: dict, free, base,
+                         bounds) -> list | None:
+    """The residuals of ``model`` (an extrapolated stage's coarse model, or its check model) on
+    the stage's rows at the stage's answer: one run of each test."""
     from .fit import _Evaluator
     from .space import ParameterSpace
-    coarse = getattr(stage.model, "coarse", None)
-    if coarse is None or summary.get("skipped"):
+    if summary.get("skipped"):
         return None
     used = tests.select(stage.model.supported(tests))
     space = ParameterSpace(tuple(free), base, bounds)
     u = space.to_unconstrained({n: float(v) for n, v in summary["params"].items()})
-    return [float(v) for v in _Evaluator(used, coarse, space).residuals(u)]
+    return [float(v) for v in _Evaluator(used, model, space).residuals(u)]
 
 
 #: a constant handed to the next stage starts at least this fraction of its range inside its
@@ -562,11 +608,19 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian,
                     jacobian_at_answer=stages[-1].jacobian_at_answer, **fit_kwargs)
-    if "coarse_residuals" not in summaries[-1]:
-        coarse_r = _coarse_residuals(tests, stages[-1], summaries[-1], free, base,
-                                     fit_kwargs.get("bounds"))
-        if coarse_r is not None:
-            summaries[-1]["coarse_residuals"] = coarse_r
+    for key, model in (("coarse_residuals", getattr(stages[-1].model, "coarse", None)),
+                       ("check_residuals", stages[-1].check_model)):
+        if key in summaries[-1] or model is None:
+            continue
+        if progress and key == "check_residuals":
+            print(f"check: {model.label} at the answer (a second extrapolation pair)",
+                  flush=True)
+        r = _residuals_at_answer(tests, stages[-1], model, summaries[-1], free, base,
+                                 fit_kwargs.get("bounds"))
+        if r is not None:
+            summaries[-1][key] = r
+            if key == "check_residuals":
+                summaries[-1]["check_model"] = model.describe()
             if record_path:
                 _write_json_atomic(record_path, {"fingerprint": fingerprint, "done": summaries})
     shift = discretisation_shift(summaries)
@@ -578,8 +632,9 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
     extrapolated = extrapolation_check(summaries, base, fit_kwargs.get("bounds"))
     if extrapolated is not None:
         # the working model is itself an estimate of a finer resolution: its error is what
-        # the assumed order of convergence decides
-        check, disc = extrapolated, dict(extrapolated["linearised_shift"])
+        # the assumed order of convergence decides, and (with a check model) what a finer
+        # pair of resolutions would change
+        check, disc = extrapolated, dict(extrapolated["discretisation"])
     combined = {}
     for n in final.params:
         s = final.stderr.get(n)

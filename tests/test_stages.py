@@ -380,6 +380,60 @@ def test_an_extrapolated_stage_removes_a_first_order_error_and_measures_its_orde
     assert "from order 1 to 2" in notes
 
 
+class SecondOrderError(Discretised):
+    """Force = A v (1 + 0.4/N + 1.6/N²): first-order extrapolation leaves a part behind."""
+
+    name = "second"
+
+    def _group_predictor(self, config, quantities, velocities):
+        v = jnp.asarray(velocities)
+        k = 1.0 + 0.4 / self.resolution + 1.6 / self.resolution ** 2
+        return lambda p: p.A * v * k
+
+
+def test_a_check_resolution_gives_a_second_extrapolation_pair(tmp_path):
+    # continuum data A v; the model 4, 8 -> continuum at order 1 is k_e = 2 k8 - k4 = 1 - 1.6/32
+    # (A fits 500 / 0.95); the pair 8, 16 is k_p = 2 k16 - k8 = 1 - 1.6/128 (A: 500 / 0.9875)
+    v = np.array([100.0, 200.0, 300.0, 400.0])
+    tests = TestSet(tuple(Measurement("flat", 0.0, R, float(a), "peak_force", 500.0 * float(a),
+                                      5.0 * float(a), "synthetic") for a in v))
+    working = calibrate.ExtrapolatedModel(SecondOrderError(4), SecondOrderError(8))
+    chain = [calibrate.Stage(SecondOrderError(4), max_iter=30),
+             calibrate.Stage(working, max_iter=30, jacobian="broyden",
+                             check_model=SecondOrderError(16))]
+    staged = calibrate.fit_stages(tests, chain, free=("A",), start={"A": 400.0},
+                                  state_dir=str(tmp_path), progress=False, ftol=1e-14,
+                                  xtol=1e-12)
+    assert staged.params["A"] == pytest.approx(500.0 / 0.95, rel=1e-6)
+    check = staged.resolution_check
+    assert check["pair"] == (8, 16)
+    # every prediction moves by (k_p - k_e) / k_e in units of the 1 % data uncertainty
+    np.testing.assert_allclose(check["pair_change"], 100.0 * (0.9875 - 0.95) / 0.95,
+                               rtol=1e-6)
+    assert check["pair_shift"]["A"] == pytest.approx(500.0 / 0.95 - 500.0 / 0.9875, rel=0.05)
+    assert staged.discretisation["A"] == max(check["pair_shift"]["A"],
+                                             check["linearised_shift"]["A"])
+    from calibrate.report import discretisation_notes
+    assert "the pair 8, 16 cells/R" in "\n".join(discretisation_notes(staged))
+    # the check ran once, at the answer, and is kept with the record: a resumed chain reuses it
+    record = json.load(open(tmp_path / "stages.json"))
+    assert record["done"][-1]["check_model"]["resolution"] == 16
+    again = calibrate.fit_stages(tests, chain, free=("A",), start={"A": 400.0},
+                                 state_dir=str(tmp_path), resume=True, progress=False,
+                                 ftol=1e-14, xtol=1e-12)
+    assert again.resolution_check["pair_shift"] == check["pair_shift"]
+
+
+def test_a_check_resolution_needs_an_extrapolated_chain():
+    from calibrate.stages import mpm_chain
+    with pytest.raises(ValueError, match="check resolution 6"):
+        mpm_chain((4, 7), check_resolution=6, target=float("inf"))
+    with pytest.raises(ValueError, match="give a target"):
+        mpm_chain((4, 7), check_resolution=10)
+    stages = mpm_chain((3, 4, 7), target=float("inf"), check_resolution=10)
+    assert [s.check_model.resolution if s.check_model else None for s in stages] == [None, 10]
+
+
 def test_a_coarse_jacobian_is_scaled_to_the_finer_models_forces():
     # the same relative sensitivities: the coarse Jacobian's rows times F_fine / F_coarse is
     # the fine model's Jacobian exactly when the error is a factor (here 1 + 0.4 / N)
@@ -478,8 +532,9 @@ def test_the_bundled_mpm_twin_is_labelled_synthetic_and_complete():
 
 
 def test_the_demos_stages():
-    from calibrate.demo import DATA_RESOLUTION
+    from calibrate.demo import DATA
     from calibrate.stages import mpm_chain
+    DATA_RESOLUTION = DATA["twin"][1]
     plain = mpm_chain((4, 7))
     assert [(s.name, s.max_iter) for s in plain] == [("mpm4", 4), ("mpm7", 3)]
     assert all(s.jacobian == "broyden" and s.model.config_overrides == {"dtype": "float32"}

@@ -122,6 +122,12 @@ def refused(argv, capsys, text):
     (["--model", "mpm", "--resolution", "5", "--order", "2"],
      "--order applies to an extrapolated fit only"),
     (["--model", "mpm", "--extrapolate", "16", "--no-extrapolate"], "contradict each other"),
+    (["--model", "mpm", "--resolution", "4,7", "--check-resolution", "7"],
+     "--check-resolution 7 is not finer than the finest resolution 7"),
+    (["--model", "mpm", "--no-extrapolate", "--check-resolution", "10"],
+     "--check-resolution applies to an extrapolated fit only"),
+    (["--model", "analytic", "--check-resolution", "10"],
+     "--check-resolution applies to --model mpm only"),
     (["--model", "analytic", "--no-extrapolate"], "--no-extrapolate applies to --model mpm"),
     (["--model", "piston", "--time-budget", "5"], "--time-budget applies to --model mpm"),
     (["--model", "mpm", "--time-budget", "0"], "'0' is outside (0, inf) min"),
@@ -243,6 +249,23 @@ def test_mpm_fit_over_the_time_budget_is_refused_before_any_run(tmp_path, capsys
     out = capsys.readouterr().out
     assert "estimated cost of the MPM stages" in out and "solver runs" in out and "min" in out
     assert len(no_fit) == 1
+
+
+def test_a_check_resolution_is_counted_and_given_to_the_working_stage(tmp_path, capsys,
+                                                                      no_fit):
+    argv = [write(tmp_path, GOOD), "--model", "mpm", "--free", "A", "--out",
+            str(tmp_path / "o"), "--no-progress"]
+    with pytest.raises(Reached):
+        cli_main(argv)
+    plain = capsys.readouterr().out
+    with pytest.raises(Reached):
+        cli_main(argv + ["--check-resolution", "10"])
+    checked = capsys.readouterr().out
+    assert no_fit[0][-1].check_model is None and no_fit[1][-1].check_model.resolution == 10
+
+    def runs(out):
+        return float(out.split("stages (2-core CPU, compilation excluded): ~")[1].split()[0])
+    assert "10 cells/R at the answer" in checked and runs(checked) > runs(plain)
 
 
 def test_mpm_defaults_are_the_demos_chain(tmp_path, capsys, no_fit):
