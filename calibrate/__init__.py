@@ -44,6 +44,7 @@ __all__ = ["load_tests", "TestSet", "Measurement", "DataError", "fit", "FitResul
 
 
 def data_path(name: str = "twin.csv") -> str:
-    """Path of a bundled data file (``twin.csv``: synthetic; ``template.csv``: to fill in)."""
+    """Path of a bundled data file (``continuum_twin.csv``, ``twin.csv``: synthetic;
+    ``template.csv``: to fill in)."""
     import os
     return os.path.join(os.path.dirname(__file__), "data", name)

@@ -17,7 +17,8 @@ holds M, B and G at the paper's values, here the truth.  From a start 30 % off, 
 1. the analytic surrogate (seconds), on the rows it can predict;
 2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's resolution
    (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
-   forward differences at 4 cells per radius, then Broyden-updated, five iterations at most;
+   forward differences at 4 cells per radius, then Broyden-updated (re-measured by its own
+   differences where a step is rejected), eight iterations at most;
    the standard errors then come from forward differences of this model at the answer, and
    one run at ``--check-resolution`` (default 10) cells per radius there gives the pair 7, 10
    whose extrapolation is the second estimate of the discretisation uncertainty
@@ -167,7 +168,8 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
               "the answer above, then predicting them", flush=True)
         blind = calibrate.predict_held_out(
             tests, lambda m: m.nose == BLIND_NOSE, model, free=MPM_FREE, start=final.params,
-            base=true_params, initial_jacobian=final.jacobian_u, max_iter=BLIND_BUDGET,
+            base=true_params, initial_jacobian=final.jacobian_u, refresh_jacobian=True,
+            max_iter=BLIND_BUDGET,
             state_dir=os.path.join(a.out, "blind"), resume=a.resume,
             progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6)
         with open(os.path.join(a.out, "blind", "prediction.json"), "w") as fh:
@@ -234,7 +236,7 @@ def main(argv=None) -> int:
                    help="MPM cells per radius of the MPM stages, coarse to fine (default 4,7)")
     p.add_argument("--max-iter", type=int, default=None,
                    help="the MPM stages' iterations in all, split in proportion to their "
-                        "default budgets (default: 5 for the extrapolated stage, 4 + 3 "
+                        "default budgets (default: 8 for the extrapolated stage, 4 + 3 "
                         "without --extrapolate; the surrogate's 30 are extra); --model "
                         "analytic: the fit's (default 30)")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),

@@ -134,7 +134,12 @@ class _Evaluator:
         self._last = (u_np.copy(), r, J)
         return r, J
 
-    def residuals_and_difference_jacobian(self, u, step: float):
+    def difference_jacobian(self, u, r, step: float):
+        """The forward-difference Jacobian at ``u`` from its known residuals ``r``: one
+        forward evaluation per constant (see :meth:`residuals_and_difference_jacobian`)."""
+        return self.residuals_and_difference_jacobian(u, step, r=np.asarray(r, dtype=float))[1]
+
+    def residuals_and_difference_jacobian(self, u, step: float, r=None):
         """Residuals at ``u`` and their forward-difference Jacobian, ``(J)_ij = (r_i(u + step
         e_j) - r_i(u)) / step`` (a step away from the usable soils' edge is taken backwards):
         one forward evaluation per constant (``step`` in ``u``, log / logit units), all
@@ -149,7 +154,8 @@ class _Evaluator:
         keys = [self._key(p) for p in [u] + points]
         key = self.model.covering_key(keys)
         (_, _, res_jit, _), _ = self._functions(u, None if key is NO_COVER else key)
-        r = np.asarray(res_jit(jnp.asarray(u)))
+        if r is None:
+            r = np.asarray(res_jit(jnp.asarray(u)))
         J = np.empty((len(r), len(u)))
         for j, (p, h) in enumerate(zip(points, steps)):
             fn = res_jit if key is not NO_COVER else self._functions(p)[0][2]
@@ -178,7 +184,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         skip_unsupported: bool = True, bounds: dict | None = None,
         callback: Callable | None = None, jacobian: str = "exact",
         initial_jacobian=None, initial_jacobian_residuals=None,
-        difference_model: Model | None = None, jacobian_at_answer: bool = False) -> FitResult:
+        difference_model: Model | None = None, jacobian_at_answer: bool = False,
+        refresh_jacobian: bool = False) -> FitResult:
     """Fit the free soil constants to a test set; returns a :class:`FitResult` (SI units).
 
     Args:
@@ -205,6 +212,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             ``u``; its model's residuals at ``start`` scale it row by row to this model's forces.
         jacobian_at_answer: with ``"broyden"`` / ``"difference"``, the errors from forward
             differences of ``model`` at the answer (a run per constant), not the path's.
+        refresh_jacobian: with ``"broyden"`` / ``"difference"``, a rejected step replaces the
+            updated Jacobian by forward differences of ``model`` at the current point (a run
+            per constant, once per accepted point): a secant Jacobian that no longer predicts
+            the loss otherwise only shortens the steps, iteration after iteration.
 
     Raises:
         ValueError: bad options, no row the model can predict, an unusable or unstable start.
@@ -237,6 +248,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
     options = {"learning_rate": learning_rate} if optimizer == "adam" else {}
     if jacobian != "exact":
         options["jacobian"] = jacobian
+        if refresh_jacobian:
+            options["refresh_jacobian"] = True
     fingerprint = _fingerprint(used, model, space, optimizer, options)
     state_path = os.path.join(state_dir, STATE_FILE) if state_dir else None
     if state_dir:
@@ -272,7 +285,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
                        broyden=jacobian != "exact", J0=J0, J0_residuals=r_old,
                        difference_step=DIFFERENCE_STEP if jacobian == "difference" else None,
                        difference_ev=(_Evaluator(used, difference_model, space)
-                                      if difference_model is not None else None))
+                                      if difference_model is not None else None),
+                       refresh=refresh_jacobian and jacobian != "exact")
     finally:
         reporter.close()
     u = np.asarray(state["u"], dtype=float)
@@ -378,7 +392,8 @@ def _scaled_jacobian(J, tests, r, r_other):
 
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None,
-            J0_residuals=None, difference_step=None, difference_ev=None, **__):
+            J0_residuals=None, difference_step=None, difference_ev=None, refresh=False,
+            **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
@@ -387,7 +402,9 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     ``nu``) determines the rest of the run, and ``r, J`` are recomputed from ``u`` on resume
     (the same deterministic function, so the same numbers).  With ``broyden`` a trial costs
     a forward evaluation only and ``J`` follows Broyden's update; ``r`` and ``J`` are then
-    part of the saved state.
+    part of the saved state.  With ``refresh`` a rejected trial replaces ``J`` by forward
+    differences of ``ev`` at ``u`` (once until a step is accepted; ``refreshed`` in the
+    history).
     """
     if saved is None:
         state = _new_state(fingerprint, u0, start_values)
@@ -449,7 +466,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         # an iteration: a fit whose optimum lies on the edge of the usable soils (a coarse
         # model softening the sand) moves along that edge instead of spending its iteration
         # budget on refused steps.
-        refusals, why, lam_earned = 0, None, lam
+        refusals, why, lam_earned, refreshed = 0, None, lam, False
         while True:
             step = np.linalg.solve(H + lam * np.eye(len(u)), -g)
             big = np.max(np.abs(step))
@@ -510,6 +527,16 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 if state["lam"] > 1e16:
                     state["converged"] = True
                     state["message"] = "damping diverged (no descent step)"
+                elif broyden and refresh and not state.get("refreshed_here"):
+                    # the secant Jacobian no longer predicts the loss: more damping alone
+                    # would only shorten the steps; re-measure it where the fit stands
+                    report.warn(f"  step rejected: the Jacobian re-measured by {len(u)} forward "
+                                f"differences of {ev.model.label}")
+                    J = ev.difference_jacobian(u, r, DIFFERENCE_STEP)
+                    state["lam"], state["nu"], refreshed = lam_earned, 2.0, True
+                    state["refreshed_here"] = True
+        if accepted:
+            state["refreshed_here"] = False
         state["iteration"] += 1
         state["u"] = [float(x) for x in u]
         state["loss"] = loss
@@ -519,6 +546,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                                  "accepted": accepted, "lam": state["lam"],
                                  **({"refusals": refusals, "refused_because": why}
                                     if refusals else {}),
+                                 **({"refreshed": True} if refreshed else {}),
                                  **({"unusable_soil": unusable[0]} if unusable else {}),
                                  **({"unstable": unstable} if unstable else {})})
         _save(state_path, state, callback)

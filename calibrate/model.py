@@ -259,8 +259,8 @@ class MPMModel(Model):
     inside the run (``SimConfig(soil_time_step=True)``), so the predictions are continuous and
     differentiable in the constants; only the number of steps is static, sized for a ladder of
     wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  It runs APIC
-    on the uniform grid, as its twin data were made (with the solver's default the demo's fit
-    stalls short of the truth: docs/calibration.md), and rounds a flat nose's edge by
+    on the uniform grid (with the solver's default transfer the demo's fit stalled short of the
+    truth: docs/calibration.md), and rounds a flat nose's edge by
     ``flat_edge_fillet`` cells, which vanishes with the cell.  Both constants come from
     verification runs, not from data: ``cfl`` 0.5 is the longest step that keeps the flat
     nose's overshooting impact within the CFL limit (``benchmarks/time_step.py --parts cfl``);

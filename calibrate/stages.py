@@ -51,7 +51,7 @@ MPM_RESOLUTIONS = (4, 7)
 SURROGATE_BUDGET = 30
 #: iterations of :func:`mpm_chain`'s stages by default: every coarser stage, the finest of a
 #: plain chain, the extrapolated working stage
-COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 5
+COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +78,9 @@ class Stage:
     #: from this one's is a second estimate of the discretisation uncertainty
     #: (:func:`extrapolation_check`)
     check_model: Model | None = None
+    #: a rejected step re-measures the Jacobian by forward differences of the stage's model
+    #: (``calibrate.fit(refresh_jacobian=True)``; :func:`mpm_chain`'s Broyden stages)
+    refresh_jacobian: bool = False
 
     @property
     def name(self) -> str:
@@ -254,7 +257,8 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
                   jacobian_model=(m.coarse if kind == "difference" and jacobian is None
                                   else None),
                   jacobian_at_answer=k == last and kind != "exact",
-                  check_model=check if k == last else None)
+                  check_model=check if k == last else None,
+                  refresh_jacobian=kind != "exact")
             for k, (m, n_it, kind) in enumerate(zip(models, budget, kinds))]
 
 
@@ -593,7 +597,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                      initial_jacobian_residuals=previous_r,
                      difference_model=(stage.jacobian_model if stage.jacobian == "difference"
                                        else None),
-                     jacobian_at_answer=stage.jacobian_at_answer, **fit_kwargs)
+                     jacobian_at_answer=stage.jacobian_at_answer,
+                     refresh_jacobian=stage.refresh_jacobian, **fit_kwargs)
         summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
         final = result
@@ -607,7 +612,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian,
-                    jacobian_at_answer=stages[-1].jacobian_at_answer, **fit_kwargs)
+                    jacobian_at_answer=stages[-1].jacobian_at_answer,
+                    refresh_jacobian=stages[-1].refresh_jacobian, **fit_kwargs)
     for key, model in (("coarse_residuals", getattr(stages[-1].model, "coarse", None)),
                        ("check_residuals", stages[-1].check_model)):
         if key in summaries[-1] or model is None:

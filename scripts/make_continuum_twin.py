@@ -122,9 +122,9 @@ def combine(runs_dir: str, noise: float, seed: int, out_dir: str) -> None:
         measured.append(Measurement(m.nose, m.half_angle_deg, m.radius, m.velocity, m.quantity,
                                     value, unc, label))
         table.append([m.nose, f"{m.half_angle_deg:g}" if m.nose == "cone" else "",
-                      f"{m.velocity:g}", m.quantity] + [f"{v:.6g}" for v in vals]
-                     + [f"{p:.3g}", "observed" if observed else "assumed", f"{limit:.6g}",
-                        f"{gci:.4g}", f"{gci / abs(limit):.3f}"])
+                      f"{m.velocity:g}", m.quantity] + [f"{v:.9g}" for v in vals]
+                     + [f"{p:.3g}", "observed" if observed else "assumed", f"{limit:.9g}",
+                        f"{gci:.6g}", f"{gci / abs(limit):.3f}"])
     seconds = " + ".join(f"{runs[c]['seconds']:.0f}" for c in cells)
     comment = (f"SYNTHETIC stand-in for measurements, not measurements: made by "
                f"scripts/make_continuum_twin.py (noise {noise}, seed {seed}) from the solver's "

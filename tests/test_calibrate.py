@@ -270,3 +270,24 @@ def test_mpm_model_predicts_and_differentiates_a_tiny_case():
         diffs.append((np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * s))
     median = np.median(np.stack(diffs), axis=0)
     np.testing.assert_allclose(np.asarray(J)[~peak, 0], median[~peak], rtol=0.05)
+
+
+def test_a_rejected_step_re_measures_a_misleading_secant_jacobian():
+    # a Broyden fit from a Jacobian with alpha's column of the wrong sign: Broyden's update
+    # corrects it only along the steps taken, so six iterations end far off; re-measuring it
+    # by differences at the first rejected step reaches the exact-Jacobian fit's optimum
+    tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
+    free, start = ("n", "A", "alpha"), {"n": 1.5, "A": 420.0, "alpha": 0.5}
+    exact = calibrate.fit(tests, "analytic", free=free, start=start, max_iter=40,
+                          progress=False)
+    J0 = calibrate.fit(tests, "analytic", free=free, start=start, max_iter=0,
+                       progress=False).jacobian_u
+    kw = dict(free=free, start=start, max_iter=6, progress=False, jacobian="broyden",
+              initial_jacobian=np.asarray(J0) * np.array([1.0, 1.0, -1.0]))
+    plain = calibrate.fit(tests, "analytic", **kw)
+    refreshed = calibrate.fit(tests, "analytic", refresh_jacobian=True, **kw)
+    assert plain.loss - exact.loss > 0.5
+    assert refreshed.loss - exact.loss < 1e-3
+    assert refreshed.params["n"] == pytest.approx(exact.params["n"], abs=1e-3)
+    assert any(h.get("refreshed") for h in refreshed.history)
+    assert not any(h.get("refreshed") for h in plain.history)

@@ -4,6 +4,7 @@ reported at once with its line number; the CLI's exit status 2 on bad input."""
 import json
 import os
 
+import numpy as np
 import pytest
 
 import calibrate
@@ -129,8 +130,8 @@ def test_cli_fits_and_writes_the_results(tmp_path, capsys):
         assert key in res
     assert res["units"]["params"] == {"A": "m/s", "B": "1"}
     assert res["units"]["peak_force"] == "N"
-    assert res["params"]["A"] == pytest.approx(500.0, rel=1e-3)
-    assert res["params"]["B"] == pytest.approx(2.4, rel=1e-3)
+    assert res["params"]["A"] == pytest.approx(500.0, rel=1e-6)
+    assert res["params"]["B"] == pytest.approx(2.4, rel=1e-6)
     assert (out / "summary.md").exists() and (out / "fit_flat.png").exists()
     # resuming a converged fit changes nothing; resuming another fit is refused (exit 2)
     assert cli_main([path, "--model", "piston", "--free", "A,B", "--start", "A=600,B=2",
@@ -139,3 +140,33 @@ def test_cli_fits_and_writes_the_results(tmp_path, capsys):
     assert again["params"] == res["params"]
     assert cli_main([path, "--model", "piston", "--free", "A", "--out", str(out), "--resume",
                      "--no-progress"]) == 2
+
+
+def test_the_continuum_twin_is_its_runs_extrapolated(monkeypatch):
+    """continuum_twin.csv against continuum_twin_runs.csv: each value is its row's limit with
+    the stated noise, recomputed from the three resolutions' forces, and its uncertainty the
+    noise and the grid convergence index in quadrature."""
+    import csv
+    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(__file__), "..", "scripts"))
+    from make_continuum_twin import extrapolate
+    tests = calibrate.load_tests(calibrate.data_path("continuum_twin.csv"))
+    twin = calibrate.load_tests(calibrate.data_path("twin.csv"))
+    assert [m.label() for m in tests] == [m.label() for m in twin]  # the same tests
+    with open(calibrate.data_path("continuum_twin_runs.csv")) as fh:
+        runs = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    cells = [int(k.split("_")[1]) for k in runs[0] if k.startswith("cells_")]
+    assert cells == [8, 12, 16]
+    noise = []
+    for m, row in zip(tests, runs):
+        assert (row["nose"], float(row["velocity"]), row["quantity"]) == (
+            m.nose, m.velocity, m.quantity)
+        limit, order, observed, gci = extrapolate([float(row[f"cells_{c}"]) for c in cells],
+                                                  cells)
+        assert limit == pytest.approx(float(row["limit"]), rel=1e-6)
+        assert gci == pytest.approx(float(row["gci"]), rel=1e-5)  # six digits kept
+        assert observed == (row["order_kind"] == "observed")
+        # (the data file keeps four digits of an uncertainty)
+        assert m.uncertainty == pytest.approx(np.hypot(0.04 * m.value, gci), rel=1e-3)
+        noise.append(m.value / limit - 1.0)
+    # 4 % noise: 18 draws within 4 standard deviations, their spread about 4 %
+    assert np.max(np.abs(noise)) < 0.16 and 0.02 < np.std(noise) < 0.06
