@@ -23,9 +23,9 @@ every stage takes the gradient.  The table gives every constant's
 statistical error and its discretisation uncertainty (extrapolated: how much the answer depends
 on the assumed order, or with ``--check-resolution N`` what the pair of the finest resolution
 and N changes, whichever is larger; otherwise the shift between the two finest resolutions).  ``--max-iter``
-is the MPM stages' iterations in all, split over them in proportion to their default budgets (8
+is the MPM stages' iterations in all, split over them in proportion to their default budgets (10
 for the extrapolated stage, 4 for each coarser one, 3 for the finest of a plain chain: by
-default 8); the surrogate's are extra.  Every iteration prints its time and the time left;
+default 10); the surrogate's are extra.  Every iteration prints its time and the time left;
 ``--resume`` continues across stages.
 
 Before the first run the command prints the estimated cost of the MPM stages, in solver runs

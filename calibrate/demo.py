@@ -18,7 +18,7 @@ holds M, B and G at the paper's values, here the truth.  From a start 30 % off, 
 2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's resolution
    (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
    forward differences at 4 cells per radius, then Broyden-updated (re-measured by its own
-   differences where a step is rejected), eight iterations at most;
+   differences where a step is rejected), ten iterations at most;
    the standard errors then come from forward differences of this model at the answer, and
    one run at ``--check-resolution`` (default 10) cells per radius there gives the pair 7, 10
    whose extrapolation is the second estimate of the discretisation uncertainty
@@ -153,12 +153,14 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
         print("not determined by these data: " + "; ".join(d["direction"]
                                                            for d in final.undetermined))
     profile = more = None
+    t_extras = time.perf_counter()
     if a.profile:
         from calibrate.profile import loss_profile
         print("\nLoss profile along the least-determined direction of the answer", flush=True)
         profile = loss_profile(used, model, final, progress=not a.no_progress, out_dir=a.out)
     if a.one_more:
         more = _one_more_iteration(used, model, final, true_params, a)
+    extras = time.perf_counter() - t_extras  # (not part of the demo's own time)
     blind = None
     if a.blind:
         # The working model fitted without the cone rows, which it then predicts: rows a fit
@@ -174,8 +176,10 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
             progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6)
         with open(os.path.join(a.out, "blind", "prediction.json"), "w") as fh:
             json.dump(blind.to_json(), fh, indent=1)
-    print(f"demo total: {time.perf_counter() - t0:.0f} s (MPM calibration, compilation "
-          "included)")
+    print(f"demo total: {time.perf_counter() - t0 - extras:.0f} s (MPM calibration, "
+          "compilation included"
+          + (f"; --profile / --one-more took {extras:.0f} s more)" if a.profile or a.one_more
+             else ")"))
     print(compilations.counts().line())
     # the table a user came for, last, then where the report is
     inside = [n for n in MPM_FREE if staged.combined.get(n)
@@ -218,11 +222,13 @@ def _one_more_iteration(used, model, final, base, a):
     the answer and its Jacobian, with its errors from differences at the new answer."""
     import calibrate
     print("\nOne iteration more, from the answer, its errors from differences there", flush=True)
+    folder = os.path.join(a.out, "one_more")
     return calibrate.fit(used, model, free=MPM_FREE, start=final.params, base=base,
                          max_iter=1, jacobian="broyden", initial_jacobian=final.jacobian_u,
-                         jacobian_at_answer=True, state_dir=os.path.join(a.out, "one_more"),
-                         resume=a.resume, progress=not a.no_progress, ftol=1e-3, xtol=1e-3,
-                         gtol=1e-6)
+                         jacobian_at_answer=True, state_dir=folder,
+                         resume=a.resume and os.path.exists(os.path.join(folder,
+                                                                         "fit_state.json")),
+                         progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6)
 
 
 def main(argv=None) -> int:
@@ -236,7 +242,7 @@ def main(argv=None) -> int:
                    help="MPM cells per radius of the MPM stages, coarse to fine (default 4,7)")
     p.add_argument("--max-iter", type=int, default=None,
                    help="the MPM stages' iterations in all, split in proportion to their "
-                        "default budgets (default: 8 for the extrapolated stage, 4 + 3 "
+                        "default budgets (default: 10 for the extrapolated stage, 4 + 3 "
                         "without --extrapolate; the surrogate's 30 are extra); --model "
                         "analytic: the fit's (default 30)")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"),

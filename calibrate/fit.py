@@ -214,8 +214,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             differences of ``model`` at the answer (a run per constant), not the path's.
         refresh_jacobian: with ``"broyden"`` / ``"difference"``, a rejected step replaces the
             updated Jacobian by forward differences of ``model`` at the current point (a run
-            per constant, once per accepted point): a secant Jacobian that no longer predicts
-            the loss otherwise only shortens the steps, iteration after iteration.
+            per constant, once per accepted point, not in the last iteration): a secant
+            Jacobian that no longer predicts the loss otherwise only shortens the steps,
+            iteration after iteration.
 
     Raises:
         ValueError: bad options, no row the model can predict, an unusable or unstable start.
@@ -527,7 +528,8 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 if state["lam"] > 1e16:
                     state["converged"] = True
                     state["message"] = "damping diverged (no descent step)"
-                elif broyden and refresh and not state.get("refreshed_here"):
+                elif (broyden and refresh and not state.get("refreshed_here")
+                      and state["iteration"] + 1 < max_iter):  # (an iteration left to use it)
                     # the secant Jacobian no longer predicts the loss: more damping alone
                     # would only shorten the steps; re-measure it where the fit stands
                     report.warn(f"  step rejected: the Jacobian re-measured by {len(u)} forward "

@@ -51,7 +51,7 @@ MPM_RESOLUTIONS = (4, 7)
 SURROGATE_BUDGET = 30
 #: iterations of :func:`mpm_chain`'s stages by default: every coarser stage, the finest of a
 #: plain chain, the extrapolated working stage
-COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 8
+COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 10
 
 
 @dataclasses.dataclass(frozen=True)

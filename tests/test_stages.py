@@ -541,13 +541,13 @@ def test_the_demos_stages():
                for s in plain)
     # extrapolated: the coarser resolutions are fitted first; the working stage extrapolates
     # the two finest to the data's resolution with the given order, from a difference Jacobian;
-    # max_iter: the iterations in all, in proportion to the default budgets 4 and 8
+    # max_iter: the iterations in all, in proportion to the default budgets 4 and 10
     ext = mpm_chain((4, 6, 8), target=DATA_RESOLUTION, order=2.0, max_iter=10)
     assert [(s.name, s.max_iter, s.jacobian) for s in ext] == [
-        ("mpm4", 3, "broyden"), ("mpm6-8-to-16", 7, "difference")]
+        ("mpm4", 2, "broyden"), ("mpm6-8-to-16", 8, "difference")]
     assert all(s.refresh_jacobian for s in ext)  # a rejected step re-measures the Jacobian
     working = mpm_chain((4, 7), target=DATA_RESOLUTION, order=2.0)
-    assert [(s.name, s.max_iter) for s in working] == [("mpm4-7-to-16", 8)]
+    assert [(s.name, s.max_iter) for s in working] == [("mpm4-7-to-16", 10)]
     assert working[0].jacobian_model is working[0].model.coarse  # the cheap differences
     last = ext[-1].model
     assert last.resolutions == (6, 8) and last.order == 2.0 and last.alternative_order == 1.0
@@ -648,7 +648,7 @@ def test_the_chain_to_the_continuum():
     assert isinstance(stage.model, calibrate.ExtrapolatedModel)
     assert stage.model.target_resolution is None and stage.name == "mpm4-7-to-inf"
     assert stage.model.resolutions == MPM_RESOLUTIONS and stage.model.order == 1.0
-    assert (stage.max_iter, stage.jacobian) == (8, "difference")
+    assert (stage.max_iter, stage.jacobian) == (10, "difference")
     assert stage.jacobian_model is stage.model.coarse
     # an explicit Jacobian kind on every stage, differences then of the stage's own model
     ext = mpm_chain((4, 6, 8), target=math.inf, jacobian="exact", dtype=None, max_duration=2e-4)

@@ -277,7 +277,7 @@ def test_mpm_defaults_are_the_demos_chain(tmp_path, capsys, no_fit):
     # the surrogate's own 30 iterations, then 4 and 7 cells/R extrapolated to the continuum,
     # float32, from the coarse resolution's differences
     assert [(s.name, s.max_iter, s.jacobian) for s in chain] == [
-        ("analytic", 30, "exact"), ("mpm4-7-to-inf", 8, "difference")]
+        ("analytic", 30, "exact"), ("mpm4-7-to-inf", 10, "difference")]
     working = chain[-1]
     assert working.model.target_resolution is None and working.model.order == 1.0
     assert working.jacobian_model is working.model.coarse
