@@ -420,7 +420,8 @@ class MPMModel(Model):
                   soil_time_step=wave_speed is not None,
                   soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h),
                   container_radius=4.0 * radius,
-                  # the transfer and grid its bundled twin data were made with (class docstring)
+                  # APIC on the uniform grid: with the default transfer the fit stalled (class
+                  # docstring)
                   transfer=jaxpen.APIC())
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
