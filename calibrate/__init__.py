@@ -34,12 +34,14 @@ from .model import (AnalyticModel, ExtrapolatedModel, MPMModel, Model, PistonMod
 from .report import write_report
 from .stages import Stage, StagedFit, fit_stages
 from .blind import BlindPrediction, predict_held_out
+from .profile import LossProfile, loss_profile
 
 __all__ = ["load_tests", "TestSet", "Measurement", "DataError", "fit", "FitResult",
            "ParameterSpace", "residual_function", "StateMismatch", "DEFAULT_FREE", "Model",
            "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedModel", "richardson_weight",
            "make_model", "Stage",
-           "StagedFit", "fit_stages", "BlindPrediction", "predict_held_out", "write_report",
+           "StagedFit", "fit_stages", "BlindPrediction", "predict_held_out", "LossProfile",
+           "loss_profile", "write_report",
            "data_path"]
 
 
