@@ -17,6 +17,7 @@ import numpy as np
 
 from jaxpen.soil import AbstractSoil
 
+from .console import plain_table
 from .data import Measurement, TestSet
 from .model import Model
 from .statistics import FitResult
@@ -49,9 +50,7 @@ class BlindPrediction:
         lines = [(m.label(), f"{m.value:.4g}", f"{p:.4g}", f"{s:.2g}", f"{d:+.2f}")
                  for m, p, s, d in zip(self.rows, self.predicted, self.predicted_stderr,
                                        self.deviation)]
-        widths = [max(len(r[i]) for r in [head] + lines) for i in range(len(head))]
-        fmt = lambda r: "  ".join(c.rjust(w) for c, w in zip(r, widths))  # noqa: E731
-        return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(r) for r in lines])
+        return plain_table(head, lines)
 
     def to_json(self) -> dict:
         return {"rows": [{"row": m.label(), "line": m.line, "measured": m.value,

@@ -11,7 +11,7 @@ import os
 import re
 
 __all__ = ["short_reason", "brief", "refusal_line", "report_line", "trial_events",
-           "event_lines"]
+           "event_lines", "plain_table"]
 
 #: the longest reason printed on the console, characters
 REASON_LIMIT = 60
@@ -76,3 +76,13 @@ def event_lines(events, prefix: str = "") -> list[str]:
             parts.append("trial step rejected, unstable run of " + "; ".join(e["unstable"]))
         lines.append(f"{prefix}iteration {e.get('iteration')}: " + "; ".join(parts))
     return lines
+
+
+def plain_table(head, rows) -> str:
+    """A plain-text table: ``head`` and every row right-aligned in columns two spaces apart,
+    a rule of dashes under the head (cells are printed with ``str``)."""
+    widths = [max(len(str(r[i])) for r in [head] + list(rows)) for i in range(len(head))]
+
+    def line(r):
+        return "  ".join(str(c).rjust(w) for c, w in zip(r, widths))
+    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])

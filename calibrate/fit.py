@@ -297,7 +297,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         if progress:
             print(f"  the Jacobian at the answer: {len(u)} forward differences of "
                   f"{model.label}", flush=True)
-        _, J = ev.residuals_and_difference_jacobian(u, DIFFERENCE_STEP)
+        J = ev.difference_jacobian(u, state["r"], DIFFERENCE_STEP)  # (r at u: the fit's)
         at_answer = dict(state, J=J, J_kind="difference")
         broyden = result.stderr
         result = _summarise(u, at_answer, used, model, space, ev, rcond, skipped,

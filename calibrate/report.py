@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxpen.observables import OBSERVABLES
 
-from .console import event_lines, trial_events
+from .console import event_lines, plain_table, trial_events
 from .data import Measurement, TestSet
 from .statistics import FitResult
 
@@ -52,9 +52,7 @@ def summary_table(result: FitResult, start: dict | None = None, true: dict | Non
             comb = math.hypot(stat or 0.0, discretisation.get(n) or 0.0)
             row.append(f"{abs(result.params[n] - true[n]) / comb:.2f}" if comb > 0 else "—")
         rows.append(row)
-    widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
-    line = lambda r: "  ".join(str(c).rjust(w) for c, w in zip(r, widths))  # noqa: E731
-    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])
+    return plain_table(head, rows)
 
 
 def discretisation_notes(staged) -> list[str]:

@@ -164,8 +164,8 @@ def main(argv=None):
     if not a.combine:
         for c in (int(s) for s in a.resolutions.split(",")):
             run_resolution(c, a.runs_dir)
-    stored = [n for n in os.listdir(a.runs_dir)] if os.path.isdir(a.runs_dir) else []
-    if a.combine or len([n for n in stored if n.startswith("runs_")]) >= 3:
+    stored = os.listdir(a.runs_dir) if os.path.isdir(a.runs_dir) else []
+    if a.combine or sum(n.startswith("runs_") for n in stored) >= 3:
         combine(a.runs_dir, a.noise, a.seed, a.out_dir)
 
 
