@@ -34,6 +34,7 @@ import numpy as np
 
 from jaxpen.soil import AbstractSoil, SandParams
 
+from ._parallel import ParallelPrediction
 from .console import refusal_line, short_reason
 from .data import TestSet
 from .model import NO_COVER, Model, make_model
@@ -79,8 +80,17 @@ def _compiled(tests, model, space, key=None):
             _COMPILED.clear()
             _KEYS.clear()
         residuals, predict = residual_function(tests, model, space, key)
-        _COMPILED[cache_key] = (residuals, predict, jax.jit(residuals),
-                                jax.jit(lambda u: (residuals(u), jax.jacfwd(residuals)(u))))
+
+        def with_jacobian(u):
+            return residuals(u), jax.jacfwd(residuals)(u)
+
+        if isinstance(predict, ParallelPrediction):
+            # its runs are compiled one by one and run side by side: one program around them
+            # would run them in order, and compile again for every other set of rows
+            _COMPILED[cache_key] = (residuals, predict, residuals, with_jacobian)
+        else:
+            _COMPILED[cache_key] = (residuals, predict, jax.jit(residuals),
+                                    jax.jit(with_jacobian))
     return _COMPILED[cache_key]
 
 

@@ -33,6 +33,7 @@ from jaxpen import analytic
 from jaxpen.soil import SandParams
 from jaxpen.soil import AbstractSoil
 
+from ._parallel import ParallelPrediction, join
 from .data import Measurement, TestSet
 
 __all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedModel",
@@ -437,39 +438,75 @@ class MPMModel(Model):
         steps = max(1, round(1e-6 / (reference if config.soil_time_step else dt)))
         return jaxpen.SimConfig(**{**kw, "output_interval": steps * dt})
 
-    def _group_predictor(self, config, quantities, velocities, key=None):
+    def predictor(self, tests: TestSet, key=None) -> ParallelPrediction:
+        """``predict(params) -> values`` as one compiled program per batch of velocities of a
+        nose (:meth:`batches`), run side by side (:mod:`calibrate._parallel`); each program is
+        shared by every prediction in the process that runs the same batch (a subset of the
+        rows, the same rows at another step of the fit)."""
+        from jaxpen.observables import OBSERVABLES
+        self._refuse_unsupported(tests)
+        groups: dict = {}
+        for i, m in enumerate(tests):
+            groups.setdefault(m.configuration, []).append(i)
+        programs, costs = [], []
+        slots = []  # per row: (row, program, velocity in its batch, observable in its output)
+        for (nose_kind, half_angle, radius), idx in groups.items():
+            nose = self.nose(nose_kind, half_angle, radius)
+            quantities = [tests.rows[i].quantity for i in idx]
+            # only the observables these rows need, in the registry's order
+            needed = tuple(sorted(set(quantities), key=list(OBSERVABLES).index))
+            for vs in self.batches(nose, [tests.rows[i].velocity for i in idx]):
+                cfg = self.config(nose_kind, half_angle, radius, vs,
+                                  wave_speed=self.batch_wave_speed(key, vs))
+                programs.append(self._program(cfg, tuple(float(v) for v in vs), needed))
+                # cells x steps, both proportional to the resolution
+                costs.append(len(vs) * self.resolution ** 3 * cfg.duration)
+                slots += [(i, len(programs) - 1, int(np.flatnonzero(vs == tests.rows[i].velocity)[0]),
+                           needed.index(tests.rows[i].quantity))
+                          for i in idx if tests.rows[i].velocity in vs]
+        row, program, member, column = (np.array(a) for a in zip(*slots))
+        n = len(tests)
+
+        def assemble(outputs):
+            out = jnp.zeros(n, dtype=jnp.result_type(float))
+            for k, values in enumerate(outputs):
+                mine = program == k
+                out = out.at[row[mine]].set(values[member[mine], column[mine]])
+            return out
+
+        return ParallelPrediction(tuple(programs), tuple(costs), assemble)
+
+    def _program(self, config, velocities: tuple[float, ...], needed: tuple[str, ...]):
+        """The jitted ``params -> (len(velocities), len(needed))`` observables of one batch,
+        NaN for an unstable run (the fit names the test and rejects the step); one per process
+        for each batch, observables and filter width."""
         import jaxpen
         from jaxpen.observables import OBSERVABLES
-        nose_kind, half_angle, radius = config
-        nose = self.nose(nose_kind, half_angle, radius)
-        width = self.filter_width
-        batches = [(vs, self.config(nose_kind, half_angle, radius, vs,
-                                    wave_speed=self.batch_wave_speed(key, vs)))
-                   for vs in self.batches(nose, velocities)]
-        unique = np.concatenate([vs for vs, _ in batches])
-        inverse = np.array([int(np.flatnonzero(unique == v)[0]) for v in velocities])
+        cache_key = (config, velocities, needed, self.filter_width)
+        if cache_key not in _PROGRAMS:
+            if len(_PROGRAMS) >= _MAX_PROGRAMS:
+                _PROGRAMS.pop(next(iter(_PROGRAMS)))  # the oldest
+            width = self.filter_width
 
-        # only the observables these rows need, read from each run by the registry
-        needed = sorted(set(quantities), key=list(OBSERVABLES).index)
-        column = np.array([needed.index(x) for x in quantities])
+            def observables(result):
+                return jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
 
-        def quantities_of(result):
-            return jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
-
-        def fn(params):
-            parts = []
-            for vs, cfg in batches:
-                # checked here, not in the program: it then has no host callback, and JAX's
-                # persistent cache can keep it
-                results = jaxpen.simulate_sweep(cfg, params, vs)
-                values = jax.vmap(quantities_of)(results)
-                # An unstable run gives NaN: the fit names the test and rejects the step.
+            def run(params):
+                # the velocities checked in simulate_sweep, not in the program: it then has no
+                # host callback, and JAX's persistent cache can keep it
+                results = jaxpen.simulate_sweep(config, params, velocities)
+                values = jax.vmap(observables)(results)
                 bad = jnp.any(results.unstable, axis=-1)
-                parts.append(jnp.where(bad[:, None], jnp.nan, values))
-            values = jnp.concatenate(parts)[inverse]  # (rows, needed)
-            return values[np.arange(len(quantities)), column]
+                return jnp.where(bad[:, None], jnp.nan, values)
 
-        return fn
+            _PROGRAMS[cache_key] = jax.jit(run)
+        return _PROGRAMS[cache_key]
+
+
+#: the compiled batch programs of :meth:`MPMModel._program`, oldest first
+_PROGRAMS: dict = {}
+#: how many it keeps (a demo compiles about 40)
+_MAX_PROGRAMS = 128
 
 
 def richardson_weight(coarse: float, fine: float, order: float = 1.0,
@@ -569,9 +606,15 @@ class ExtrapolatedModel(Model):
         fine = self.fine.predictor(tests, k2)
         w = self.weight
 
+        def extrapolate(f1, f2):
+            return f2 + w * (f2 - f1)
+
+        if isinstance(coarse, ParallelPrediction) and isinstance(fine, ParallelPrediction):
+            # both resolutions' runs in one pool
+            return join((coarse, fine), lambda parts: extrapolate(*parts))
+
         def predict(params: AbstractSoil) -> jax.Array:
-            f2 = fine(params)
-            return f2 + w * (f2 - coarse(params))
+            return extrapolate(coarse(params), fine(params))
 
         return predict
 
