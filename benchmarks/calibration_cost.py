@@ -22,6 +22,12 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
         --data calibrate/data/twin_fmpm.csv
     .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7 --target inf \
         --data calibrate/data/continuum_twin.csv
+    .venv/bin/python benchmarks/calibration_cost.py --workers 1,2 \
+        --data calibrate/data/continuum_twin.csv
+
+``--workers``: one prediction of every row by the demo's working model (4 and 7 cells/R, float32)
+with each number of runs side by side (``JAXPEN_WORKERS``), the counts alternated ``--repeats``
+times after one compiling call, so that each ratio is measured under the same load.
 """
 
 from __future__ import annotations
@@ -91,8 +97,13 @@ def main():
     ap.add_argument("--default-transfer", action="store_true",
                     help="--truth-chi2 with the solver's default transfer on the graded grid "
                          "(with --data calibrate/data/twin_fmpm.csv, the data it made)")
+    ap.add_argument("--workers", metavar="N1,N2",
+                    help="only the cost of one prediction by the demo's working model with each "
+                         "number of runs side by side")
     a = ap.parse_args()
     tests = calibrate.load_tests(a.data)
+    if a.workers:
+        return workers_timing(tests, [int(c) for c in a.workers.split(",")], max(a.repeats, 3))
     if a.truth_chi2:
         overrides = ({"transfer": jaxpen.SimConfig().transfer,
                       "radial_grading": jaxpen.RadialGrading()} if a.default_transfer else {})
@@ -161,6 +172,38 @@ def truth_chi2(tests, pair, overrides=None, target=16.0):
               + ", ".join(f"{k} {v:.1f}" for k, v in by_nose.items())
               + f"; largest |r| {np.max(np.abs(r)):.1f}, "
               f"{tests.rows[int(np.argmax(np.abs(r)))].label()})", flush=True)
+
+
+def workers_timing(tests, counts, repeats):
+    """Wall seconds of one prediction of ``tests`` by the demo's working model (4 and 7
+    cells/R extrapolated, float32 runs) with each count of runs side by side, alternated."""
+    from calibrate import _parallel
+    truth = jaxpen.SandParams()
+    model = calibrate.ExtrapolatedModel(calibrate.MPMModel(resolution=4, dtype="float32"),
+                                        calibrate.MPMModel(resolution=7, dtype="float32"),
+                                        order=2.0)
+    predict = model.predictor(tests, model.static_key(tests, truth))
+    print(f"{len(predict.programs)} runs of {len(tests)} rows; {_parallel.workers()} cores "
+          f"available; load average {os.getloadavg()[0]:.2f}", flush=True)
+    t = time.perf_counter()
+    first = np.asarray(predict(truth))
+    print(f"  first call (compiling every run): {time.perf_counter() - t:.0f} s", flush=True)
+    walls = {n: [] for n in counts}
+    for _ in range(repeats):
+        for n in counts:
+            os.environ[_parallel.WORKERS_ENV] = str(n)
+            t = time.perf_counter()
+            values = np.asarray(predict(truth))
+            walls[n].append(time.perf_counter() - t)
+            if not np.array_equal(values, first):
+                raise SystemExit(f"{n} side by side changed the predictions")
+    base = statistics.median(walls[counts[0]])
+    for n in counts:
+        w = statistics.median(walls[n])
+        print(f"  {n} side by side: median {w:.1f} s of {repeats} "
+              f"({', '.join(f'{x:.1f}' for x in walls[n])}); {base / w:.2f} x the throughput of "
+              f"{counts[0]}", flush=True)
+    print(f"  load average after: {os.getloadavg()[0]:.2f}")
 
 
 def _timings(res_jit, jac_jit, space, params, free, repeats, ratio):

@@ -7,7 +7,7 @@ set of rows (the blind fit's subset, a check at another resolution).  A
 process (and per machine with JAX's persistent cache) and shared by every prediction that runs
 it, and with concrete constants they run in a pool of threads, since XLA's CPU runtime keeps a
 run of the solver on one core (two runs side by side on 2 cores: 1.5 x the throughput,
-``benchmarks/calibration_cost.py --parts workers``).  Traced constants (``jit``, ``jacfwd``) run
+``benchmarks/calibration_cost.py --workers 1,2``).  Traced constants (``jit``, ``jacfwd``) run
 them in order, traced like any function.
 
 The pool's size is :func:`workers`: ``$JAXPEN_WORKERS``, else the cores this process may use.

@@ -14,15 +14,18 @@ where it can predict with the soil), then the MPM solver, its runs in float32 (`
 fit itself is float64).  By default the solver runs at 4 and 7 cells per radius
 (``--resolution``) and the working stage fits the two finest resolutions Richardson-extrapolated
 to the continuum (``--extrapolate inf``; ``--extrapolate N``: to N cells per radius, the
-resolution synthetic data were made at), assuming order ``--order`` (default 1), from a Jacobian
-by forward differences of its coarser resolution at its start, then Broyden-updated; resolutions
-coarser than those two are fitted before it.  ``--no-extrapolate`` fits every resolution in
+resolution synthetic data were made at), assuming order ``--order`` (default 2, the solver's
+order for the hemisphere and the cone at these resolutions), from a Jacobian by forward
+differences of its coarser resolution at its start, then Broyden-updated; resolutions coarser
+than those two are fitted before it.  At its answer one more run of every test at
+``--check-resolution`` cells per radius (default 10, where finer than the finest resolution;
+0: none) gives the second extrapolation pair.  ``--no-extrapolate`` fits every resolution in
 turn, the finest last, from one ``jacfwd`` at the coarsest, then Broyden-updated.
 ``--jacobian`` gives every MPM stage one kind instead; with ``--optimizer adam`` or ``lbfgs``
 every stage takes the gradient.  The table gives every constant's
 statistical error and its discretisation uncertainty (extrapolated: how much the answer depends
-on the assumed order, or with ``--check-resolution N`` what the pair of the finest resolution
-and N changes, whichever is larger; otherwise the shift between the two finest resolutions).  ``--max-iter``
+on the assumed order, or what the pair of the finest resolution and the check resolution
+changes, whichever is larger; otherwise the shift between the two finest resolutions).  ``--max-iter``
 is the MPM stages' iterations in all, split over them in proportion to their default budgets (10
 for the extrapolated stage, 4 for each coarser one, 3 for the finest of a plain chain: by
 default 10); the surrogate's are extra.  Every iteration prints its time and the time left;
@@ -53,8 +56,8 @@ from jaxpen import validation
 from jaxpen.observables import OBSERVABLES
 from jaxpen.problems import NOSES
 
-from .stages import (COARSE_BUDGET, FINEST_BUDGET, MPM_RESOLUTIONS, SURROGATE_BUDGET,
-                     WORKING_BUDGET)
+from .stages import (COARSE_BUDGET, FINEST_BUDGET, MPM_CHECK_RESOLUTION, MPM_ORDER,
+                     MPM_RESOLUTIONS, SURROGATE_BUDGET, WORKING_BUDGET)
 
 __all__ = ["main", "parse_args"]
 
@@ -97,13 +100,15 @@ def _parser():
                         "extrapolating (model mpm only)")
     p.add_argument("--order", type=num(0, 10, lo_open=True),
                    help="assumed order of convergence of the extrapolation (model mpm "
-                        "only; default 1)")
-    p.add_argument("--check-resolution", metavar="N", type=num(1, 64, integer=True),
+                        f"only; default {MPM_ORDER:g}, the solver's for the hemisphere and the "
+                        "cone between 4 and 7 cells per radius)")
+    p.add_argument("--check-resolution", metavar="N", type=num(0, 64, integer=True),
                    help="one more run of every test at N cells per radius (finer than the "
                         "finest --resolution) at the extrapolated answer: the second "
                         "extrapolation pair of the discretisation uncertainty, which is then "
                         "the larger of its shift and the assumed order's (model mpm, "
-                        "extrapolated only; default none; make demo uses 10)")
+                        f"extrapolated only; default {MPM_CHECK_RESOLUTION} where finer than "
+                        "the finest resolution, as make demo; 0: none)")
     p.add_argument("--jacobian", choices=("exact", "broyden", "difference"),
                    help="every MPM stage: jacfwd at every accepted point (exact: an iteration "
                         "costs 1 + (number of free constants) forward runs), or one at the "
@@ -242,6 +247,17 @@ def _mpm_target(args):
     return float("inf") if args.extrapolate is None else args.extrapolate
 
 
+def _check_resolution(args):
+    """The check run's cells per radius: ``--check-resolution`` (0: none), else
+    :data:`~calibrate.stages.MPM_CHECK_RESOLUTION` for an extrapolated fit whose finest
+    resolution is coarser; ``None``: no check run."""
+    if args.check_resolution is not None:
+        return args.check_resolution or None
+    finest = (args.resolution or MPM_RESOLUTIONS)[-1]
+    extrapolated = _mpm_target(args) is not None
+    return MPM_CHECK_RESOLUTION if extrapolated and MPM_CHECK_RESOLUTION > finest else None
+
+
 def _option_problems(args):
     """Options that do not apply to the chosen model / optimiser (silently ignored before)."""
     problems = []
@@ -273,7 +289,7 @@ def _option_problems(args):
         elif args.check_resolution is not None and _mpm_target(args) is None:
             problems.append("--check-resolution applies to an extrapolated fit only (two "
                             "resolutions or more, without --no-extrapolate); drop it")
-        elif args.check_resolution is not None and not args.check_resolution > res[-1]:
+        elif args.check_resolution and not args.check_resolution > res[-1]:
             problems.append(f"--check-resolution {args.check_resolution} is not finer than the "
                             f"finest resolution {res[-1]}; give a larger N")
         n_stages = len(res) - 1 if _mpm_target(args) is not None else len(res)
@@ -328,6 +344,7 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
     evaluation at its answer (:func:`calibrate.stages.extrapolation_check`) and one of its
     check model if it has one, and a stage with ``jacobian_at_answer`` k more of its own
     there."""
+    from ._parallel import WORKERS_ENV, workers
     k = len(free)
     groups, tangents = {}, {}  # per MPMModel: its groups; the most tangents a stage runs it with
 
@@ -377,14 +394,19 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
         lines.append(f"  {stage.name}: {n} iterations, {how}: ~{runs:.0f} solver runs, "
                      f"~{seconds / 60:.2g} min")
         total_runs, total_s = total_runs + runs, total_s + seconds
+    side = workers()
     for key, (m, todo) in groups.items():
         worst = max((validation.estimate_cost(cfg, batch=len(v), tangents=tangents.get(key, 0))
                      for cfg, v in todo), key=lambda c: c.memory)
         print(f"memory (largest batch, {tangents.get(key, 0)} tangents, {m.resolution} "
               f"cells/R): {worst.summary()}")
-        validation.check_memory(worst, force=force)
-    print(f"estimated cost of the MPM stages (2-core CPU, compilation excluded): "
-          f"~{total_runs:.0f} solver runs, ~{total_s / 60:.2g} min")
+        # up to `side` runs are in memory at once
+        together = min(side, len(todo))
+        validation.check_memory(worst._replace(memory=validation.BASE_MEMORY + together * (
+            worst.memory - validation.BASE_MEMORY)), force=force)
+    print(f"estimated cost of the MPM stages (2-core CPU, one run at a time, compilation "
+          f"excluded): ~{total_runs:.0f} solver runs, ~{total_s / 60:.2g} min; they run {side} "
+          f"side by side (${WORKERS_ENV}), which takes less")
     for line in lines:
         print(line)
     if total_s > 60.0 * time_budget and not force:
@@ -459,9 +481,9 @@ def _fit(args, compilations) -> int:
             # the chain's own Jacobians need Levenberg-Marquardt; Adam and L-BFGS take the
             # gradient of every stage
             mpm = mpm_chain(args.resolution or MPM_RESOLUTIONS, target=_mpm_target(args),
-                            order=args.order or 1.0, dtype=args.dtype or "float32",
+                            order=args.order or MPM_ORDER, dtype=args.dtype or "float32",
                             max_iter=args.max_iter, max_duration=args.max_duration,
-                            check_resolution=args.check_resolution,
+                            check_resolution=_check_resolution(args),
                             jacobian=args.jacobian or (None if args.optimizer == "lm"
                                                        else "exact"))
             _mpm_cost(mpm, tests, free, args.force, base,

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+import time
 import warnings
 
 __all__ = ["CACHE_ENV", "DEFAULT_CACHE_DIR", "MIN_COMPILE_TIME_S", "CompilationCounter",
@@ -101,6 +102,10 @@ class CompilationCounts:
         saved_s: seconds the cache's programs took to compile when written (JAX keeps whole
             seconds), less reading them back.
         directory: the cache's folder, or ``None`` when it is off.
+        large: of the others, those that took at least :data:`MIN_COMPILE_TIME_S` (the
+            solver's programs; the rest are single operations run eagerly and small helpers).
+        wall_s: wall-clock seconds with at least one compilation under way (less than
+            ``compile_s`` where threads compiled side by side).
     """
 
     compilations: int = 0
@@ -108,20 +113,26 @@ class CompilationCounts:
     compile_s: float = 0.0
     saved_s: float = 0.0
     directory: str | None = None
+    large: int = 0
+    wall_s: float = 0.0
 
     def line(self) -> str:
         """One line for a command's output, e.g. ``compilations: 14 (9 from the cache in
         .cache/jax, 150 s saved); 4 s compiling the other 5``."""
+        large = f"{self.large} over {MIN_COMPILE_TIME_S:g} s; " if self.large else ""
+        wall = (f", {self.wall_s:.0f} s of wall time" if 0 < self.wall_s < self.compile_s - 0.5
+                else "")
         if self.directory is None:
-            return (f"compilations: {self.compilations} (no persistent cache); "
-                    f"{self.compile_s:.0f} s compiling")
+            return (f"compilations: {self.compilations} ({large}no persistent cache); "
+                    f"{self.compile_s:.0f} s compiling{wall}")
         where = os.path.relpath(self.directory)
         if where.startswith(os.pardir):
             where = self.directory
-        line = (f"compilations: {self.compilations} ({self.from_cache} from the cache in "
+        line = (f"compilations: {self.compilations} ({large}{self.from_cache} from the cache in "
                 f"{where}, {max(self.saved_s, 0.0):.0f} s saved)")
         others = self.compilations - self.from_cache
-        return line + (f"; {self.compile_s:.0f} s compiling the other {others}" if others else "")
+        return line + (f"; {self.compile_s:.0f} s compiling the other {others}{wall}" if others
+                       else "")
 
 
 class CompilationCounter:
@@ -138,6 +149,7 @@ class CompilationCounter:
         # a hit's event comes just before its compilation's, in the thread compiling it
         self._pending = threading.local()
         self._counts = CompilationCounts(directory=directory)
+        self._spans: list[tuple[float, float]] = []  # (start, end) of each compilation, s
         self._listeners = (self._on_event, self._on_duration)
         self._active = False
 
@@ -166,7 +178,7 @@ class CompilationCounter:
 
     def counts(self) -> CompilationCounts:
         with self._lock:
-            return self._counts
+            return dataclasses.replace(self._counts, wall_s=_union_length(self._spans))
 
     def _on_event(self, event: str, **_) -> None:
         if event == _HIT_EVENT:
@@ -178,9 +190,23 @@ class CompilationCounter:
         elif event == _COMPILE_EVENT:
             hit, saved = getattr(self._pending, "hit", False), getattr(self._pending, "saved", 0.0)
             self._pending.hit, self._pending.saved = False, 0.0
+            end = time.perf_counter()
             with self._lock:
                 c = self._counts
                 self._counts = dataclasses.replace(
                     c, compilations=c.compilations + 1, from_cache=c.from_cache + hit,
                     compile_s=c.compile_s + (0.0 if hit else duration),
-                    saved_s=c.saved_s + saved)
+                    saved_s=c.saved_s + saved,
+                    large=c.large + (not hit and duration >= MIN_COMPILE_TIME_S))
+                if not hit:
+                    self._spans.append((end - duration, end))
+
+
+def _union_length(spans) -> float:
+    """Total length of the union of ``(start, end)`` intervals."""
+    total, reach = 0.0, -float("inf")
+    for start, end in sorted(spans):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total

@@ -58,7 +58,8 @@ import numpy as np  # noqa: E402
 
 from calibrate.compilation import CompilationCounter, enable_cache  # noqa: E402
 from calibrate.console import brief, report_line  # noqa: E402
-from calibrate.stages import MPM_RESOLUTIONS, SURROGATE_BUDGET, mpm_chain  # noqa: E402
+from calibrate.stages import (MPM_CHECK_RESOLUTION, MPM_ORDER, MPM_RESOLUTIONS,  # noqa: E402
+                              SURROGATE_BUDGET, mpm_chain)
 
 from jaxpen import SandParams, soil  # noqa: E402
 
@@ -71,10 +72,6 @@ MPM_FREE = ("n", "A", "alpha")
 #: per ``--data``: the file, and the resolution it stands for (cells per radius; None: the
 #: continuum) that the working stage extrapolates to
 DATA = {"continuum": ("continuum_twin.csv", None), "twin": ("twin.csv", 16)}
-#: the finer resolution of the second extrapolation pair, cells per radius
-CHECK_RESOLUTION = 10
-#: the order of convergence the extrapolation assumes (see the module docstring)
-DEMO_ORDER = 2.0
 #: the nose whose rows the blind fit leaves out and predicts, and that fit's iterations
 BLIND_NOSE, BLIND_BUDGET = "cone", 3
 
@@ -91,6 +88,7 @@ def soil_summary(params: SandParams) -> None:
 def mpm_demo(a, compilations: CompilationCounter) -> int:
     """The MPM calibration (the default ``make demo``)."""
     import calibrate
+    from calibrate._parallel import WORKERS_ENV, workers
     from calibrate.report import discretisation_notes, summary_table, write_report
 
     t0 = time.perf_counter()
@@ -110,6 +108,8 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     print(f"Fitting {', '.join(MPM_FREE)}; {', '.join(held)} held at the paper's values (in this "
           "twin experiment: the truth). These data leave M undetermined; B and G are determined "
           "more weakly and held to keep the demo short")
+    side = workers()  # (a bad $JAXPEN_WORKERS refused before anything runs)
+    print(f"The solver's runs go {side} side by side (${WORKERS_ENV}; the cores available)")
     if a.extrapolate and len(a.resolutions) >= 2:
         n1, n2 = a.resolutions[-2:]
         coarse = "".join(f"MPM at {c} cells/R; " for c in a.resolutions[:-2])
@@ -198,7 +198,10 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     if profile is not None:
         print("\n" + profile.summary())
         print(f"  figure: {os.path.join(a.out, 'loss_profile.png')}")
-    if more is not None:
+    if more is not None and all(more.params[n] == final.params[n] for n in MPM_FREE):
+        print("\nOne iteration more: its step was rejected (the loss rose at the trial point), "
+              "so the answer and its errors are those above")
+    elif more is not None:
         change = {n: more.stderr[n] / final.stderr[n] - 1.0 for n in MPM_FREE
                   if final.stderr.get(n) and more.stderr.get(n)}
         print("\nOne iteration more: " + ", ".join(
@@ -259,12 +262,12 @@ def main(argv=None) -> int:
                         "for --data twin), the coarse stage only taking the Jacobian "
                         "(default); --no-extrapolate: the finest alone, after a fitted coarse "
                         "stage")
-    p.add_argument("--check-resolution", type=int, default=CHECK_RESOLUTION,
+    p.add_argument("--check-resolution", type=int, default=MPM_CHECK_RESOLUTION,
                    help="cells per radius of one more run of every test at the extrapolated "
                         "answer, whose pair with the finest resolution is the second estimate "
-                        f"of the discretisation uncertainty (default {CHECK_RESOLUTION}; 0: "
+                        f"of the discretisation uncertainty (default {MPM_CHECK_RESOLUTION}; 0: "
                         "none)")
-    p.add_argument("--order", type=float, default=DEMO_ORDER,
+    p.add_argument("--order", type=float, default=MPM_ORDER,
                    help="the extrapolation's assumed order of convergence (default 2: the "
                         "hemisphere's and cone's between 4 and 7 cells/R; the discretisation "
                         "uncertainty is the answer's dependence on it against order 1)")

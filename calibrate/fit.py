@@ -62,12 +62,15 @@ def residual_function(tests: TestSet, model: Model, space: ParameterSpace, key=N
 
 
 _COMPILED: dict = {}
-_KEYS: dict = {}  # per (data, model, free constants): the static keys compiled, latest first
+_KEYS: dict = {}  # per (model, free constants): the static keys compiled, latest first
+
+
+def _model_identity(model, space) -> list:
+    return [type(model).__qualname__, model.describe(), space.describe(), repr(space.base)]
 
 
 def _identity(tests, model, space) -> str:
-    return json.dumps([type(model).__qualname__, model.describe(), tests.fingerprint(),
-                       space.describe(), repr(space.base)], default=str)
+    return json.dumps(_model_identity(model, space) + [tests.fingerprint()], default=str)
 
 
 def _compiled(tests, model, space, key=None):
@@ -102,9 +105,11 @@ class _Evaluator:
     def __init__(self, tests, model, space):
         self.tests, self.model, self.space = tests, model, space
         self._last = None  # (u, r, J) of the latest Jacobian evaluation
-        # the static keys compiled so far for this data, model and space, latest first: shared
-        # by every evaluator in the process (a chain's later check reuses a fit's compilation)
-        self._keys: list = _KEYS.setdefault(_identity(tests, model, space), [])
+        # the static keys compiled so far for this model and space, latest first: shared by
+        # every evaluator in the process, whatever its rows (a chain's later check, the blind
+        # fit's subset: the MPM model's runs are compiled one by one, per key)
+        self._keys: list = _KEYS.setdefault(json.dumps(_model_identity(model, space),
+                                                       default=str), [])
 
     def _key(self, u):
         return self.model.static_key(self.tests, self.space.to_params(jnp.asarray(u)))
@@ -115,12 +120,14 @@ class _Evaluator:
         # a compilation that covers this key predicts the same (MPM: a higher time-step level
         # only runs the record longer): reuse it rather than compile again; a new one is made
         # with headroom and covers every earlier one, so that the next trials reuse it
-        for known in self._keys:
-            if self.model.covering_key([known, key]) == known:
-                key = known
+        # (keys of other rows' velocities cover nothing here)
+        known = [k for k in self._keys if self.model.covering_key([k, key]) is not NO_COVER]
+        for k in known:
+            if self.model.covering_key([k, key]) == k:
+                key = k
                 break
         else:
-            wider = self.model.covering_key([self.model.headroom_key(key)] + self._keys)
+            wider = self.model.covering_key([self.model.headroom_key(key)] + known)
             key = key if wider is NO_COVER else wider
             self._keys.insert(0, key)
         return _compiled(self.tests, self.model, self.space, key), u

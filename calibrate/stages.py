@@ -40,7 +40,8 @@ from .fit import MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
 from .model import Model, richardson_weight
 
-__all__ = ["Stage", "StagedFit", "fit_stages", "mpm_chain", "split_budget", "MPM_RESOLUTIONS"]
+__all__ = ["Stage", "StagedFit", "fit_stages", "mpm_chain", "split_budget", "MPM_RESOLUTIONS",
+           "MPM_ORDER", "MPM_CHECK_RESOLUTION"]
 
 STAGES_FILE = "stages.json"
 
@@ -52,6 +53,15 @@ SURROGATE_BUDGET = 30
 #: iterations of :func:`mpm_chain`'s stages by default: every coarser stage, the finest of a
 #: plain chain, the extrapolated working stage
 COARSE_BUDGET, FINEST_BUDGET, WORKING_BUDGET = 4, 3, 10
+#: the order of convergence the working stage's extrapolation assumes by default: the solver's
+#: hemisphere and cone forces converge at about second order between 4 and 7 cells per radius
+#: (the order that takes them from 4 and 7 to 16 cells/R is 1.5-2.1 at the paper's constants;
+#: docs/calibration.md, "The order"); the answer's dependence on it against order 1 is part of
+#: its discretisation uncertainty
+MPM_ORDER = 2.0
+#: cells per radius of the working stage's check run by default (the second extrapolation pair
+#: 7, 10 of :data:`MPM_RESOLUTIONS`), where it is finer than the finest resolution
+MPM_CHECK_RESOLUTION = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +187,8 @@ def split_budget(total: int, budgets: Sequence[int]) -> list[int]:
 
 
 def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | None = None,
-              order: float = 1.0, dtype: str | None = "float32", max_iter: int | None = None,
+              order: float = MPM_ORDER, dtype: str | None = "float32",
+              max_iter: int | None = None,
               max_duration: float | None = None, jacobian: str | None = None,
               check_resolution: int | None = None) -> list:
     """The MPM stages of a chain, coarse to fine (``make demo``'s and ``jaxpen-calibrate
@@ -193,7 +204,8 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
             by forward differences of its coarse resolution at its start (one coarse run per
             constant, scaled to the extrapolated forces), then Broyden-updated;
             ``math.inf``: the same, extrapolated to the continuum (for measurements).
-        order: the extrapolation's assumed order of convergence.
+        order: the extrapolation's assumed order of convergence (default
+            :data:`MPM_ORDER`).
         dtype: precision of the solver runs (``None``: the solver's default, float64); the fit
             itself is float64 either way.
         max_iter: the MPM iterations in all, split over the stages by :func:`split_budget` in

@@ -1,6 +1,7 @@
 """The persistent compilation cache of the calibration commands and their count of compilations
 (:mod:`calibrate.compilation`), on a tiny program rather than the solver."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -88,6 +89,17 @@ def test_the_line():
                           directory=os.path.abspath(os.path.join(".cache", "jax")))
     assert c.line() == ("compilations: 14 (9 from the cache in .cache/jax, 150 s saved); 4 s "
                         "compiling the other 5")
+    # the solver's programs counted apart, and the wall time where threads compiled together
+    c = dataclasses.replace(c, large=3, compile_s=40.0, wall_s=25.0)
+    assert c.line() == ("compilations: 14 (3 over 0.5 s; 9 from the cache in .cache/jax, 150 s "
+                        "saved); 40 s compiling the other 5, 25 s of wall time")
+
+
+def test_wall_time_is_the_union_of_the_compilations_spans():
+    from calibrate.compilation import _union_length
+    assert _union_length([]) == 0.0
+    assert _union_length([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == 4.0
+    assert _union_length([(0.0, 1.0), (0.2, 0.5)]) == 1.0
 
 
 def test_the_commands_take_no_cache():

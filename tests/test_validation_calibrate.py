@@ -256,15 +256,22 @@ def test_a_check_resolution_is_counted_and_given_to_the_working_stage(tmp_path, 
     argv = [write(tmp_path, GOOD), "--model", "mpm", "--free", "A", "--out",
             str(tmp_path / "o"), "--no-progress"]
     with pytest.raises(Reached):
-        cli_main(argv)
+        cli_main(argv + ["--check-resolution", "0"])  # none
     plain = capsys.readouterr().out
     with pytest.raises(Reached):
-        cli_main(argv + ["--check-resolution", "10"])
+        cli_main(argv)  # the default: 10 cells/R, as make demo
     checked = capsys.readouterr().out
+    with pytest.raises(Reached):
+        cli_main(argv + ["--check-resolution", "12"])
     assert no_fit[0][-1].check_model is None and no_fit[1][-1].check_model.resolution == 10
+    assert no_fit[2][-1].check_model.resolution == 12
+    with pytest.raises(Reached):  # a finest resolution of 10: no default check run
+        cli_main(argv + ["--resolution", "6,10"])
+    assert no_fit[3][-1].check_model is None
+    capsys.readouterr()
 
     def runs(out):
-        return float(out.split("stages (2-core CPU, compilation excluded): ~")[1].split()[0])
+        return float(out.split("compilation excluded): ~")[1].split()[0])
     assert "10 cells/R at the answer" in checked and runs(checked) > runs(plain)
 
 
@@ -279,7 +286,8 @@ def test_mpm_defaults_are_the_demos_chain(tmp_path, capsys, no_fit):
     assert [(s.name, s.max_iter, s.jacobian) for s in chain] == [
         ("analytic", 30, "exact"), ("mpm4-7-to-inf", 10, "difference")]
     working = chain[-1]
-    assert working.model.target_resolution is None and working.model.order == 1.0
+    assert working.model.target_resolution is None and working.model.order == 2.0
+    assert working.check_model.resolution == 10
     assert working.jacobian_model is working.model.coarse
     assert working.model.coarse.config_overrides == {"dtype": "float32"}
     # --max-iter: the MPM iterations in all; an explicit --jacobian applies to every MPM stage
