@@ -6,7 +6,7 @@ set of rows (the blind fit's subset, a check at another resolution).  A
 :class:`ParallelPrediction` keeps them as separate programs instead: each is compiled once per
 process (and per machine with JAX's persistent cache) and shared by every prediction that runs
 it, and with concrete constants they run in a pool of threads, since XLA's CPU runtime keeps a
-run of the solver on one core (two runs side by side on 2 cores: 1.5 x the throughput,
+run of the solver on about one core (two runs side by side on 2 cores: 1.9 x the throughput,
 ``benchmarks/calibration_cost.py --workers 1,2``).  Traced constants (``jit``, ``jacfwd``) run
 them in order, traced like any function.
 
