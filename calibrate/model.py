@@ -5,7 +5,8 @@ A model turns a test set into a pure function ``predict(params) -> Float[Array, 
 
 * :class:`MPMModel` (``"mpm"``): each test run with :func:`jaxpen.simulate` at constant velocity
   (the inverse experiment), for its own duration and depth, the time step following the trial
-  constants; the quantities read with :mod:`jaxpen.signals`.
+  constants; the quantities read with :mod:`jaxpen.signals`.  Each run is a compiled program of
+  its own, and a prediction runs them side by side (:mod:`calibrate._parallel`).
 * :class:`ExtrapolatedModel`: two MPM resolutions Richardson-extrapolated to a finer one.
 * :class:`AnalyticModel` (``"analytic"``): the paper's closed forms, for Grigoryan's sand only:
   the flat-nose peak ``piston_shock(V).stress × π R²``, the quasi-steady force of a flat end or
@@ -459,11 +460,13 @@ class MPMModel(Model):
                 cfg = self.config(nose_kind, half_angle, radius, vs,
                                   wave_speed=self.batch_wave_speed(key, vs))
                 programs.append(self._program(cfg, tuple(float(v) for v in vs), needed))
-                # cells x steps, both proportional to the resolution
+                # cells (~ N^2) x steps (~ N x duration), for the order the runs start in
                 costs.append(len(vs) * self.resolution ** 3 * cfg.duration)
-                slots += [(i, len(programs) - 1, int(np.flatnonzero(vs == tests.rows[i].velocity)[0]),
-                           needed.index(tests.rows[i].quantity))
-                          for i in idx if tests.rows[i].velocity in vs]
+                for i in idx:
+                    m = tests.rows[i]
+                    if m.velocity in vs:
+                        member = int(np.flatnonzero(vs == m.velocity)[0])
+                        slots.append((i, len(programs) - 1, member, needed.index(m.quantity)))
         row, program, member, column = (np.array(a) for a in zip(*slots))
         n = len(tests)
 
@@ -505,7 +508,7 @@ class MPMModel(Model):
 
 #: the compiled batch programs of :meth:`MPMModel._program`, oldest first
 _PROGRAMS: dict = {}
-#: how many it keeps (a demo compiles about 40)
+#: how many it keeps (the demo compiles 27: 9 runs at each of 4, 7 and 10 cells/R)
 _MAX_PROGRAMS = 128
 
 
