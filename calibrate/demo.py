@@ -29,7 +29,8 @@ Then, unless ``--no-blind``, the working model fits the flat and hemisphere rows
 the answer and Jacobian of the fit of every row: the optimum does not depend on the start) and
 predicts the cone rows it never saw (:func:`calibrate.predict_held_out`).  ``--profile``
 evaluates the loss along the answer's least-determined direction (:mod:`calibrate.profile`),
-``--one-more`` runs one more iteration to show how stable the uncertainties are.
+``--one-more`` runs one more accepted step (up to three iterations) to show how stable the
+uncertainties are.
 
 ``--no-extrapolate`` fits 4, then 7 cells per radius alone; ``--model analytic`` fits the
 surrogate to its own twin (``twin_analytic.csv``, about a minute).  MPM runs in float32
@@ -74,6 +75,8 @@ MPM_FREE = ("n", "A", "alpha")
 DATA = {"continuum": ("continuum_twin.csv", None), "twin": ("twin.csv", 16)}
 #: the nose whose rows the blind fit leaves out and predicts, and that fit's iterations
 BLIND_NOSE, BLIND_BUDGET = "cone", 3
+#: the most iterations ``--one-more`` takes to find one accepted step
+ONE_MORE_TRIES = 3
 
 
 def soil_summary(params: SandParams) -> None:
@@ -198,13 +201,15 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     if profile is not None:
         print("\n" + profile.summary())
         print(f"  figure: {os.path.join(a.out, 'loss_profile.png')}")
-    if more is not None and all(more.params[n] == final.params[n] for n in MPM_FREE):
-        print("\nOne iteration more: its step was rejected (the loss rose at the trial point), "
-              "so the answer and its errors are those above")
+    if more is not None and all(more[0].params[n] == final.params[n] for n in MPM_FREE):
+        print(f"\nOne step more: none accepted in {more[1]} iterations (the loss rose at every "
+              "trial point), so the answer and its errors are those above")
     elif more is not None:
+        more, tries = more
         change = {n: more.stderr[n] / final.stderr[n] - 1.0 for n in MPM_FREE
                   if final.stderr.get(n) and more.stderr.get(n)}
-        print("\nOne iteration more: " + ", ".join(
+        after = f" (after {tries - 1} rejected)" if tries > 1 else ""
+        print(f"\nOne step more{after}: " + ", ".join(
             f"{n} = {more.params[n]:.4g} ± {more.stderr[n]:.2g} ({change[n]:+.1%} in its "
             "stat. err)" for n in change) + f"; largest change {max(map(abs, change.values())):.1%}")
     if blind is not None:
@@ -221,17 +226,24 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
 
 
 def _one_more_iteration(used, model, final, base, a):
-    """The stability check of the uncertainties: one more iteration of the working model from
-    the answer and its Jacobian, with its errors from differences at the new answer."""
+    """The stability check of the uncertainties: one more accepted step of the working model
+    from the answer and its Jacobian, with its errors from differences at the new answer.  A
+    rejected step raises the damping and the next iteration tries a shorter one, up to
+    :data:`ONE_MORE_TRIES` iterations.  Returns the fit and its iterations."""
     import calibrate
-    print("\nOne iteration more, from the answer, its errors from differences there", flush=True)
+    print("\nOne step more, from the answer, its errors from differences there", flush=True)
     folder = os.path.join(a.out, "one_more")
-    return calibrate.fit(used, model, free=MPM_FREE, start=final.params, base=base,
-                         max_iter=1, jacobian="broyden", initial_jacobian=final.jacobian_u,
-                         jacobian_at_answer=True, state_dir=folder,
-                         resume=a.resume and os.path.exists(os.path.join(folder,
-                                                                         "fit_state.json")),
-                         progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6)
+    kw = dict(free=MPM_FREE, start=final.params, base=base, jacobian="broyden",
+              initial_jacobian=final.jacobian_u, state_dir=folder, progress=not a.no_progress,
+              ftol=1e-3, xtol=1e-3, gtol=1e-6)
+    resume = a.resume and os.path.exists(os.path.join(folder, "fit_state.json"))
+    for tries in range(1, ONE_MORE_TRIES + 1):
+        more = calibrate.fit(used, model, max_iter=tries, resume=resume or tries > 1, **kw)
+        if any(more.params[n] != final.params[n] for n in MPM_FREE) or more.converged:
+            break
+    # the errors at where it ended (no iteration more: the state is at its budget)
+    return calibrate.fit(used, model, max_iter=tries, resume=True, jacobian_at_answer=True,
+                         **kw), tries
 
 
 def main(argv=None) -> int:
@@ -283,8 +295,9 @@ def main(argv=None) -> int:
                         "the least-determined direction of the answer (six runs of the "
                         "working model; loss_profile.png in --out)")
     p.add_argument("--one-more", action="store_true",
-                   help="also run one more iteration from the answer and report how much the "
-                        "standard errors change (the stability of the uncertainties)")
+                   help="also take one more accepted step from the answer (up to "
+                        f"{ONE_MORE_TRIES} iterations) and report how much the standard errors "
+                        "change (the stability of the uncertainties)")
     p.add_argument("--no-cache", action="store_true",
                    help="compile every program afresh, without JAX's persistent compilation "
                         "cache (default: in $JAXPEN_CACHE_DIR, else .cache/jax; "
