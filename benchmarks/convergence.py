@@ -102,9 +102,11 @@ def _grading(text):
 
 def _options(args):
     """The configuration fields every series of a run shares: contact, transfer, precision."""
+    linear, quadratic = args.viscosity
     return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype,
             "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
-            "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell}
+            "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell,
+            "viscosity_linear": linear, "viscosity_quadratic": quadratic}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -429,6 +431,12 @@ def main():
                          "extrapolated to the third")
     ap.add_argument("--order", type=float, default=2.0,
                     help="the order the --fillets study extrapolates at (default 2, the demo's)")
+    default = jaxpen.SimConfig()
+    ap.add_argument("--viscosity", metavar="LINEAR,QUADRATIC",
+                    type=lambda s: tuple(float(x) for x in s.split(",")),
+                    default=(default.viscosity_linear, default.viscosity_quadratic),
+                    help="the artificial bulk viscosity's coefficients (default SimConfig's, "
+                         f"{default.viscosity_linear:g},{default.viscosity_quadratic:g})")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
@@ -444,7 +452,8 @@ def main():
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}, "
           f"radial grading {args.radial_grading!r}, {args.particles_per_cell} particles per "
-          "cell and axis", flush=True)
+          f"cell and axis, viscosity {args.viscosity[0]:g} (linear), {args.viscosity[1]:g} "
+          "(quadratic)", flush=True)
     if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:
