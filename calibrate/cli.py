@@ -316,19 +316,12 @@ def _option_problems(args):
 
 def _groups(model, tests, soil):
     """The ``(config, velocities)`` of every (nose, batch of velocities) group an evaluation of
-    the MPM model ``model`` on ``tests`` runs once, each checked (``ValueError``)."""
-    import numpy as np
-
-    velocities = {}
-    for m in tests:
-        velocities.setdefault(m.configuration, set()).add(m.velocity)
+    the MPM model ``model`` on ``tests`` runs once (:meth:`MPMModel.runs`, its step sized for
+    ``soil``), each checked (``ValueError``)."""
     out = []
-    for (nose, half, radius), vs in velocities.items():
-        for v in model.batches(model.nose(nose, half, radius), vs):
-            cfg = model.config(nose, half, radius, v,
-                               model.wave_speed_level(float(np.max(v)), soil))
-            validation.check_run(cfg, soil, v, 0.0)
-            out.append((cfg, v))
+    for cfg, v, _ in model.runs(tests, model.static_key(tests, soil)):
+        validation.check_run(cfg, soil, v, 0.0)
+        out.append((cfg, v))
     return out
 
 

@@ -201,11 +201,12 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     if profile is not None:
         print("\n" + profile.summary())
         print(f"  figure: {os.path.join(a.out, 'loss_profile.png')}")
-    if more is not None and all(more[0].params[n] == final.params[n] for n in MPM_FREE):
-        print(f"\nOne step more: none accepted in {more[1]} iterations (the loss rose at every "
+    if more is not None:
+        more, tries = more
+    if more is not None and all(more.params[n] == final.params[n] for n in MPM_FREE):
+        print(f"\nOne step more: none accepted in {tries} iterations (the loss rose at every "
               "trial point), so the answer and its errors are those above")
     elif more is not None:
-        more, tries = more
         change = {n: more.stderr[n] / final.stderr[n] - 1.0 for n in MPM_FREE
                   if final.stderr.get(n) and more.stderr.get(n)}
         after = f" (after {tries - 1} rejected)" if tries > 1 else ""

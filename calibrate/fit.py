@@ -121,9 +121,10 @@ class _Evaluator:
         # only runs the record longer): reuse it rather than compile again; a new one is made
         # with headroom and covers every earlier one, so that the next trials reuse it
         # (keys of other rows' velocities cover nothing here)
-        known = [k for k in self._keys if self.model.covering_key([k, key]) is not NO_COVER]
-        for k in known:
-            if self.model.covering_key([k, key]) == k:
+        both = [(k, self.model.covering_key([k, key])) for k in self._keys]
+        known = [k for k, cover in both if cover is not NO_COVER]
+        for k, cover in both:
+            if cover == k:
                 key = k
                 break
         else:

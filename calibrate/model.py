@@ -45,6 +45,15 @@ __all__ = ["Model", "AnalyticModel", "PistonModel", "MPMModel", "ExtrapolatedMod
 NO_COVER = object()
 
 
+def _row_groups(tests: TestSet) -> dict:
+    """The row indices of ``tests`` by test configuration ``(nose, half_angle_deg, radius)``,
+    in the order the configurations first appear."""
+    groups: dict = {}
+    for i, m in enumerate(tests):
+        groups.setdefault(m.configuration, []).append(i)
+    return groups
+
+
 class Model(abc.ABC):
     """A forward model.  Subclasses define :meth:`unsupported` and either
     :meth:`_group_predictor` (rows grouped by configuration, the default :meth:`predictor`) or
@@ -116,11 +125,8 @@ class Model(abc.ABC):
             ValueError: some row is not supported (drop them first with :meth:`supported`).
         """
         self._refuse_unsupported(tests)
-        groups: dict = {}
-        for i, m in enumerate(tests):
-            groups.setdefault(m.configuration, []).append(i)
         parts = []
-        for config, idx in groups.items():
+        for config, idx in _row_groups(tests).items():
             rows = [tests.rows[i] for i in idx]
             # (a model without a static key need not take the argument)
             fn = self._group_predictor(config, tuple(m.quantity for m in rows),
@@ -446,27 +452,17 @@ class MPMModel(Model):
         rows, the same rows at another step of the fit)."""
         from jaxpen.observables import OBSERVABLES
         self._refuse_unsupported(tests)
-        groups: dict = {}
-        for i, m in enumerate(tests):
-            groups.setdefault(m.configuration, []).append(i)
         programs, costs = [], []
         slots = []  # per row: (row, program, velocity in its batch, observable in its output)
-        for (nose_kind, half_angle, radius), idx in groups.items():
-            nose = self.nose(nose_kind, half_angle, radius)
-            quantities = [tests.rows[i].quantity for i in idx]
+        for k, (cfg, vs, rows) in enumerate(self.runs(tests, key)):
             # only the observables these rows need, in the registry's order
-            needed = tuple(sorted(set(quantities), key=list(OBSERVABLES).index))
-            for vs in self.batches(nose, [tests.rows[i].velocity for i in idx]):
-                cfg = self.config(nose_kind, half_angle, radius, vs,
-                                  wave_speed=self.batch_wave_speed(key, vs))
-                programs.append(self._program(cfg, tuple(float(v) for v in vs), needed))
-                # cells (~ N^2) x steps (~ N x duration), for the order the runs start in
-                costs.append(len(vs) * self.resolution ** 3 * cfg.duration)
-                for i in idx:
-                    m = tests.rows[i]
-                    if m.velocity in vs:
-                        member = int(np.flatnonzero(vs == m.velocity)[0])
-                        slots.append((i, len(programs) - 1, member, needed.index(m.quantity)))
+            needed = tuple(sorted({tests.rows[i].quantity for i in rows},
+                                  key=list(OBSERVABLES).index))
+            programs.append(self._program(cfg, tuple(float(v) for v in vs), needed))
+            # cells (~ N^2) x steps (~ N x duration), for the order the runs start in
+            costs.append(len(vs) * self.resolution ** 3 * cfg.duration)
+            slots += [(i, k, int(np.flatnonzero(vs == tests.rows[i].velocity)[0]),
+                       needed.index(tests.rows[i].quantity)) for i in rows]
         row, program, member, column = (np.array(a) for a in zip(*slots))
         n = len(tests)
 
@@ -478,6 +474,19 @@ class MPMModel(Model):
             return out
 
         return ParallelPrediction(tuple(programs), tuple(costs), assemble)
+
+    def runs(self, tests: TestSet, key=None) -> list[tuple]:
+        """What an evaluation of ``tests`` runs: ``(config, velocities, rows)`` per nose
+        configuration and batch of velocities (:meth:`batches`), its step sized for ``key``
+        (:meth:`batch_wave_speed`), ``rows`` the indices of the rows it predicts."""
+        out = []
+        for (nose_kind, half_angle, radius), idx in _row_groups(tests).items():
+            nose = self.nose(nose_kind, half_angle, radius)
+            for vs in self.batches(nose, [tests.rows[i].velocity for i in idx]):
+                cfg = self.config(nose_kind, half_angle, radius, vs,
+                                  wave_speed=self.batch_wave_speed(key, vs))
+                out.append((cfg, vs, [i for i in idx if tests.rows[i].velocity in vs]))
+        return out
 
     def _program(self, config, velocities: tuple[float, ...], needed: tuple[str, ...]):
         """The jitted ``params -> (len(velocities), len(needed))`` observables of one batch,
