@@ -69,7 +69,8 @@ def _time(fn, repeats=1):
 
 
 def reference_forward():
-    cfg = jaxpen.SimConfig()
+    from solver_benchmark import reference_config
+    cfg = reference_config()
     run = lambda: jaxpen.simulate(cfg, jaxpen.SandParams(), 276.0).force  # noqa: E731
     first, wall, _ = _time(run, 2)
     return wall

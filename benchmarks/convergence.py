@@ -106,7 +106,8 @@ def _options(args):
     return {"contact": CONTACTS[args.contact], "transfer": args.transfer, "dtype": args.dtype,
             "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
             "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell,
-            "viscosity_linear": linear, "viscosity_quadratic": quadratic}
+            "viscosity_linear": linear, "viscosity_quadratic": quadratic,
+            "volumetric": args.volumetric}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -194,7 +195,9 @@ def piston_history(args):
     print(f"\nwide piston, 276 m/s, {args.transfer!r}: face stress against exact σ (%), "
           "5 µs running means")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
-    out, volume, profile = {}, {}, {}
+    out, volume, profile, state, depth_profile = {}, {}, {}, {}, {}
+    rho_exact = float(exact.density)
+    p_exact = float(PARAMS.loading_curve(exact.density)[0])
     runs = [(c, cfl) for c in args.resolutions for cfl in (args.cfls or [None])]
     for cells, cfl in runs:
         *_, piston = _cases(cells, {**_options(args), **({} if cfl is None else {"cfl": cfl})})
@@ -226,6 +229,19 @@ def piston_history(args):
         bulk = (z > face + 4 * h) & (z < shock_speed * float(snap.t[-1]) - 6 * h)
         profile[str(c)] = [100 * (float(v_z[bulk & (r_p >= a) & (r_p < a + R / 4)].mean())
                                   / u - 1) for a in (0.0, 0.25 * R, 0.5 * R, 0.75 * R)]
+        # the same soil's state against the loading curve: a particle pushed past its final
+        # density and relieved sits below the curve, by the relief modulus (ρc² ≈ 27 GPa, about
+        # 50 times the shock's stress) times its overshoot
+        rho_b = np.asarray(snap.density[-1])[bulk]
+        p_b = np.asarray(snap.pressure[-1])[bulk]  # (with the artificial viscosity)
+        p_curve = np.asarray(PARAMS.loading_curve(jax.numpy.asarray(rho_b))[0])
+        # and its axial velocity by quarter of that length, face to front
+        zb = np.linspace(face + 4 * h, shock_speed * float(snap.t[-1]) - 6 * h, 5)
+        depth_profile[str(c)] = [100 * (float(v_z[(z >= a) & (z < b)].mean()) / u - 1)
+                                 for a, b in zip(zb[:-1], zb[1:])]
+        state[str(c)] = [100 * float(np.mean(p_b - p_curve)) / p_exact,
+                         100 * (float(rho_b.mean()) / rho_exact - 1),
+                         100 * float(rho_b.std()) / rho_exact]
     print("\nthe particles' volume against the soil's geometric volume (%)")
     print("| cells/R | " + " | ".join(f"{t} µs" for t in times) + " |\n" + "|---" * (len(times) + 1) + "|")
     for c, row in volume.items():
@@ -235,7 +251,19 @@ def piston_history(args):
     print("| cells/R | r < R/4 | R/4-R/2 | R/2-3R/4 | 3R/4-R (wall) |\n|---|---|---|---|---|")
     for c, row in profile.items():
         print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
-    return {"face_stress": out, "volume": volume, "velocity_by_radius": profile}
+    print("\nits axial velocity against the piston's (%), by quarter of its length, face to front")
+    print("| cells/R | next to the face | second | third | next to the front |\n|---|---|---|---|---|")
+    for c, row in depth_profile.items():
+        print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
+    print(f"\nthe same soil at {times[-1]} µs: its mean pressure against the loading curve at "
+          "each particle's own density (% of the exact shock's pressure), its mean density "
+          "against the exact ρ₁ and the particles' spread (%)")
+    print("| cells/R | p − p_load(ρ) | mean ρ | spread of ρ |\n|---|---|---|---|")
+    for c, row in state.items():
+        print(f"| {c} | {row[0]:+.2f} | {row[1]:+.3f} | {row[2]:.2f} |")
+    return {"face_stress": out, "volume": volume, "velocity_by_radius": profile,
+            "velocity_by_depth": depth_profile,
+            "loading_curve": state}
 
 
 def step_study(args):
@@ -329,12 +357,15 @@ def render(rows, costs, contact):
     summary = {}
     for key, label in SERIES:
         vals = [rows[c][key] for c in cells]
-        p, fstar = observed_order(cells=cells, values=vals)
+        # (fewer than three resolutions: no order; one: no extrapolation either)
+        p, fstar = (observed_order(cells=cells, values=vals) if len(cells) >= 3
+                    else (float("nan"), float("nan")))
         note = ""
-        if not 0.5 <= p <= 3.0:
+        if len(cells) >= 2 and not 0.5 <= p <= 3.0:
             # No asymptotic range in the three finest (or noise dominates their differences):
             # extrapolate the two finest at first order, the solver's order elsewhere.
-            note = f" (3-point order {p:.2f}: p = 1 assumed)"
+            note = (f" (3-point order {p:.2f}: p = 1 assumed)" if len(cells) >= 3
+                    else " (p = 1 assumed)")
             fstar = richardson(vals[-2], vals[-1], (cells[-2], cells[-1]))
             p = float("nan")
         txt = []
@@ -420,8 +451,10 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--body-cut", type=float, metavar="RAMP",
                     help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
-    ap.add_argument("--particles-per-cell", type=int, default=2,
-                    help="material points per cell along each axis (default 2)")
+    ap.add_argument("--particles-per-cell", type=int,
+                    default=jaxpen.SimConfig().particles_per_cell,
+                    help="material points per cell along each axis (default SimConfig's, "
+                         f"{jaxpen.SimConfig().particles_per_cell})")
     ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS[,REFINE]",
                     help="jaxpen.RadialGrading(FINE nose radii of uniform cells of h / REFINE, "
                          "outer cells GROWTH x h, grown over CELLS cells); the piston stays "
@@ -437,6 +470,9 @@ def main():
                     default=(default.viscosity_linear, default.viscosity_quadratic),
                     help="the artificial bulk viscosity's coefficients (default SimConfig's, "
                          f"{default.viscosity_linear:g},{default.viscosity_quadratic:g})")
+    ap.add_argument("--volumetric", default=jaxpen.SimConfig().volumetric,
+                    choices=["cell", "particle"],
+                    help="the density rate: the cell's mean dilatation or the particle's own")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
@@ -453,7 +489,7 @@ def main():
     print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}, "
           f"radial grading {args.radial_grading!r}, {args.particles_per_cell} particles per "
           f"cell and axis, viscosity {args.viscosity[0]:g} (linear), {args.viscosity[1]:g} "
-          "(quadratic)", flush=True)
+          f"(quadratic), {args.volumetric} density rate", flush=True)
     if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:

@@ -1,7 +1,7 @@
 """Benchmark of the MPM solver on the reference case (not a test).
 
 Reference: flat 20 mm rod (R = 10 mm), 276 m/s, constant velocity, 10 cells per radius, 150 µs,
-default sand, APIC on the uniform grid: a fixed workload, the one the suite's and the demo's
+default sand, APIC on the uniform grid with 2 × 2 particles per cell: a fixed workload, the one the suite's and the demo's
 times are stated against (``--transfer default`` times SimConfig's default transfer instead).
 Prints compile time, forward time (median), vmap over 8 velocities, jacfwd over the 6
 calibrated constants, checkpointed grad and the process's peak memory, a resolution study (peak
@@ -89,6 +89,17 @@ def _with(params, name, value):
     return eqx.tree_at(lambda q: getattr(q, name), params, value)
 
 
+def reference_config(cells: int = 10, transfer=None) -> jaxpen.SimConfig:
+    """The reference workload: the flat 20 mm rod at ``cells`` per radius, 150 µs, APIC (or
+    ``transfer``) with 2 × 2 particles per cell, the cell's mean dilatation and the linear
+    viscosity at 0.5, the configuration every stated multiple of it was measured against
+    (the solver's defaults have since moved to 3 × 3 particles)."""
+    from calibrate.model import COARSE_PARTICLES
+    return jaxpen.SimConfig(cells_per_radius=cells,
+                            transfer=jaxpen.APIC() if transfer is None else transfer,
+                            **COARSE_PARTICLES)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 cells per radius, 1 repeat, "
@@ -107,8 +118,8 @@ def main():
     parts = set(args.parts.split(","))
     peak_force, quasi_steady_force = _signals()
 
-    transfer = jaxpen.APIC() if args.transfer == "apic" else jaxpen.SimConfig().transfer
-    cfg = jaxpen.SimConfig(cells_per_radius=cells, transfer=transfer)
+    cfg = reference_config(cells, None if args.transfer == "apic" else jaxpen.SimConfig().transfer)
+    transfer = cfg.transfer
     params = jaxpen.SandParams()
     lay = layout(cfg)
     n_p = lay.particles.shape[0]

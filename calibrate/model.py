@@ -268,7 +268,8 @@ class MPMModel(Model):
     differentiable in the constants; only the number of steps is static, sized for a ladder of
     wave speeds (:meth:`static_key`, :meth:`headroom_key`, :meth:`covering_key`).  It runs APIC
     on the uniform grid (with the solver's default transfer the demo's fit stalled short of the
-    truth: docs/calibration.md), and rounds a flat nose's edge by
+    truth: docs/calibration.md) with 2 × 2 particles per cell (:data:`COARSE_PARTICLES`; the
+    solver's 3 × 3 cost 2.25 times as much), and rounds a flat nose's edge by
     ``flat_edge_fillet`` cells, which vanishes with the cell.  Both constants come from
     verification runs, not from data: ``cfl`` 0.5 is the longest step that keeps the flat
     nose's overshooting impact within the CFL limit (``benchmarks/time_step.py --parts cfl``);
@@ -328,7 +329,7 @@ class MPMModel(Model):
                 "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
                 "cfl": self.cfl, "time_step": "the trial soil's (soil_time_step)",
                 "flat_edge_fillet_cells": self.flat_edge_fillet, "transfer": "APIC()",
-                **{k: repr(v) for k, v in self.config_overrides.items()}}
+                **COARSE_PARTICLES, **{k: repr(v) for k, v in self.config_overrides.items()}}
 
     def unsupported(self, m):
         return None
@@ -430,7 +431,7 @@ class MPMModel(Model):
                   container_radius=4.0 * radius,
                   # APIC on the uniform grid: with the default transfer the fit stalled (class
                   # docstring)
-                  transfer=jaxpen.APIC())
+                  transfer=jaxpen.APIC(), **COARSE_PARTICLES)
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
         if "output_interval" in self.config_overrides or config.dt is not None:
@@ -514,6 +515,12 @@ class MPMModel(Model):
             _PROGRAMS[cache_key] = jax.jit(run)
         return _PROGRAMS[cache_key]
 
+
+#: The particles of the calibration model's runs, unlike the solver's defaults: 2 × 2 per cell
+#: with the cell's mean dilatation and the linear viscosity at 0.5.  The solver's 3 × 3
+#: (verified on the uniaxial piston) cost 2.25 times as much per run; the bundled data and the
+#: demo's numbers were made with these (``config_overrides`` replaces them).
+COARSE_PARTICLES = {"particles_per_cell": 2, "volumetric": "cell", "viscosity_linear": 0.5}
 
 #: the compiled batch programs of :meth:`MPMModel._program`, oldest first
 _PROGRAMS: dict = {}

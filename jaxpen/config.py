@@ -70,20 +70,26 @@ class SimConfig(eqx.Module):
             (slip bottom) and the empty space above it, m (defaults 4R, 12R, 2R).
         duration, output_interval: simulated time and the time between force samples (each
             the mean over its interval), s.
-        particles_per_cell: material points per cell along each axis.
+        particles_per_cell: material points per cell along each axis (default 3: with 2 the
+            uniaxial piston's face stress drifts away from the exact shock's as the cells
+            shrink; with 3 it holds within 1 % at 16 and 32 cells/R).
         dt, cfl, max_velocity, wave_speed: a fixed time step, s, or ``None`` for ``cfl`` of
             the CFL limit ``h / (wave_speed + max_velocity)`` (m/s; ``wave_speed`` ``None``:
             the paper's sand's behind a piston shock at ``max_velocity``).
         soil_time_step: step at ``cfl`` of the run's own soil's limit (traced, so forces are
             differentiable through the step); ``wave_speed`` must then bound that soil's.
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
-            ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only.
+            ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (defaults 1 and 2:
+            the linear term at 1 damps the shock's density overshoot, which the sand's stiff
+            relief branch would turn into a stress deficit behind it).
         contact: an :class:`~jaxpen.AbstractContact` (default :class:`~jaxpen.ParticlePenalty`).
         transfer: an :class:`~jaxpen.AbstractTransfer` (default ``FMPM(6, affine=True)``,
             whose forces do not depend on the step; :class:`~jaxpen.APIC`, ``PICFLIP``).
         body_cut, radial_grading: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off
             the body's nodes), a :class:`~jaxpen.RadialGrading` (cells growing toward the wall).
-        volumetric: ``"cell"`` (mean dilatation per cell, against locking) or ``"particle"``.
+        volumetric: the density rate: ``"particle"`` (default: each particle's own) or
+            ``"cell"`` (the mean dilatation of its cell, against locking; behind a shock it
+            leaves alternate rows of particles about ±4 % apart in density).
         mass_floor: nodes lighter than ``mass_floor · h³`` kg/rad are empty.
         dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.
         outputs: what a run records besides its force (:class:`Outputs`).
@@ -97,7 +103,7 @@ class SimConfig(eqx.Module):
     headroom: float = eqx.field(static=True, default=0.02, converter=_static_float)
     duration: float = eqx.field(static=True, default=150e-6, converter=_static_float)
     output_interval: float = eqx.field(static=True, default=1e-6, converter=_static_float)
-    particles_per_cell: int = eqx.field(static=True, default=2)
+    particles_per_cell: int = eqx.field(static=True, default=3)
     dt: float | None = eqx.field(static=True, default=None,
                                  converter=lambda x: None if x is None else _static_float(x))
     max_velocity: float = eqx.field(static=True, default=300.0, converter=_static_float)
@@ -105,10 +111,10 @@ class SimConfig(eqx.Module):
         static=True, default=None, converter=lambda x: None if x is None else _static_float(x))
     cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
     soil_time_step: bool = eqx.field(static=True, default=False)
-    viscosity_linear: float = eqx.field(static=True, default=0.5, converter=_static_float)
+    viscosity_linear: float = eqx.field(static=True, default=1.0, converter=_static_float)
     viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
     contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
-    volumetric: str = eqx.field(static=True, default="cell")
+    volumetric: str = eqx.field(static=True, default="particle")
     mass_floor: float = eqx.field(static=True, default=1e-9, converter=_static_float)
     transfer: AbstractTransfer = eqx.field(static=True, default=FMPM(6, affine=True))
     body_cut: BodyCut | None = eqx.field(static=True, default=None)

@@ -125,7 +125,8 @@ def test_refined_radial_cells_set_the_step():
     assert cfl_time_step(refined) == pytest.approx(cfl_time_step(plain) / 2)
     assert b.dt <= cfl_time_step(refined) * (1 + 1e-12) < a.dt
     near = b.particles[:, 0] < b.radial.r_fine
-    np.testing.assert_allclose(b.particle_area[near], (h / 2 / 2) * (h / 2))
+    ppc = cfg.particles_per_cell
+    np.testing.assert_allclose(b.particle_area[near], (h / 2 / ppc) * (h / ppc))
 
 
 def test_a_float32_graded_step_stays_float32():

@@ -287,12 +287,14 @@ def test_body_cut_weights_sum_to_one_and_keep_momentum():
 
 def test_body_cut_keeps_the_wide_piston_and_differentiates():
     """With ``BodyCut`` and APIC the wide piston's face stress stays within 2 % of the exact
-    shock's at 4 cells/R (APIC's affine offsets taken from the particle instead of the kept nodes' centre
-    lost three quarters of it), and forward mode agrees with central differences."""
+    shock's at 4 cells/R with 2 × 2 particles per cell (APIC's affine offsets taken from the
+    particle instead of the kept nodes' centre lost three quarters of it), and forward mode
+    agrees with central differences."""
     R = 0.005
     cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=R, cells_per_radius=4,
                            soil_depth=0.02, headroom=0.004, duration=12e-6,
-                           body_cut=jaxpen.BodyCut(), transfer=jaxpen.APIC())
+                           body_cut=jaxpen.BodyCut(), transfer=jaxpen.APIC(),
+                           particles_per_cell=2, volumetric="cell", viscosity_linear=0.5)
     params = jaxpen.SandParams()
     sigma = float(jaxpen.analytic.piston_shock(276.0, params).stress)
 

@@ -136,7 +136,7 @@ def test_a_sweep_checks_its_velocities_before_tracing_and_compiles_no_callback()
 def test_cost_estimate_and_memory_budget():
     cfg = problems.constant_rate("flat", cells_per_radius=8)
     cost = validation.estimate_cost(cfg)
-    assert cost.particles == 32 * 96 * 4  # 4R × 12R, 2 × 2 particles per cell
+    assert cost.particles == 32 * 96 * 9  # 4R × 12R, 3 × 3 particles per cell
     lay = jaxpen.config.layout(cfg)
     assert cost.steps == lay.n_out * lay.steps_per_output
     assert cost.memory == pytest.approx(validation.BASE_MEMORY + cost.particles * 1300)
@@ -146,11 +146,11 @@ def test_cost_estimate_and_memory_budget():
                                          / validation.THROUGHPUT)
     apic = validation.estimate_cost(dataclasses.replace(cfg, transfer=jaxpen.APIC()))
     assert apic.seconds == pytest.approx(cost.particles * cost.steps / validation.THROUGHPUT)
-    assert "12288 particles" in cost.summary()
+    assert "27648 particles" in cost.summary()
     sweep = validation.estimate_cost(cfg, batch=8)
     assert sweep.memory - validation.BASE_MEMORY == pytest.approx(8 * cost.particles * 1300)
     huge = validation.estimate_cost(problems.constant_rate("flat", cells_per_radius=200))
-    assert huge.particles == 7_680_000 and huge.memory > validation.MEMORY_BUDGET
+    assert huge.particles == 17_280_000 and huge.memory > validation.MEMORY_BUDGET
     with pytest.raises(ValueError, match=r"over the 8 GiB memory budget; .* or pass --force"):
         validation.check_memory(huge)
     validation.check_memory(huge, force=True)

@@ -71,7 +71,7 @@ def test_too_many_snapshots(tmp_path, capsys):
 def test_memory_budget_refused_unless_force(capsys):
     err, out = refused(["simulate", "--cells-per-radius", "200"], capsys,
                        "over the 8 GiB memory budget", "or pass --force")
-    assert "estimate: 7680000 particles × 22200 steps" in out and "h on a 2-core CPU" in out
+    assert "estimate: 17280000 particles × 22200 steps" in out and "h on a 2-core CPU" in out
 
 
 def test_output_paths_checked_before_the_run(tmp_path, capsys):
