@@ -60,17 +60,21 @@ CONTACTS = {
     "detected": jaxpen.ParticleDetectedNodeContact(),
 }
 
-# Candidate error sources, each one switch away from the configuration under study.
+# Candidate error sources, each one switch away from the configuration under study (a function
+# of its options where the switch depends on them).
 BUDGET = {
     "contact: node band (1 cell)": dict(contact=jaxpen.NodeBandContact()),
     "contact: particle-detected nodes": dict(contact=jaxpen.ParticleDetectedNodeContact()),
     "contact: penalty, half-size 0 (centres)": dict(contact=jaxpen.ParticlePenalty(half_size=0.0)),
-    "viscosity halved (0.25, 1.0)": dict(viscosity_linear=0.25, viscosity_quadratic=1.0),
+    "viscosity halved": lambda o: dict(viscosity_linear=o["viscosity_linear"] / 2,
+                                       viscosity_quadratic=o["viscosity_quadratic"] / 2),
     "viscosity off": dict(viscosity_linear=0.0, viscosity_quadratic=0.0),
     "transfer: PIC/FLIP 0.95": dict(transfer=jaxpen.PICFLIP(0.95)),
     "transfer: FMPM(3)": dict(transfer=jaxpen.FMPM(3)),
-    "particles per cell 3x3": dict(particles_per_cell=3),
-    "volumetric: per particle (no mean dilatation)": dict(volumetric="particle"),
+    "particles per cell: 2 x 2 for 3 x 3 and 3 x 3 for any other":
+        lambda o: dict(particles_per_cell=2 if o["particles_per_cell"] == 3 else 3),
+    "volumetric: the other density rate (cell mean or particle)":
+        lambda o: dict(volumetric="cell" if o["volumetric"] == "particle" else "particle"),
     "corner: flat edge rounded, radius h (flat only)": dict(corner_fillet=1.0),
     "empty-node mass floor 1e-6 (x1000)": dict(mass_floor=1e-6),
     "container 8R (wall reflection)": dict(container_radius=8 * R),
@@ -412,6 +416,7 @@ def budget(args):
         result[(c, "baseline")] = base
         print(f"{c} cells/R baseline: " + ", ".join(f"{k} {base[k]:.4g}" for k in keys), flush=True)
         for name, ov in BUDGET.items():
+            ov = ov(_options(args)) if callable(ov) else ov
             if ov.get("contact") == base_contact:
                 continue
             vals, _ = measure(c, {**_options(args), **ov})

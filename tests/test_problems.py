@@ -39,10 +39,11 @@ def test_presets_run_stably_with_wall_friction(nose):
 
 def test_elastic_rod_peak_close_to_rigid_and_soft_rod_capped():
     # The peak is a resolution-dependent transient; the elastic/rigid ratio was measured at
-    # 0.89, 0.92, 0.93 for 4, 6, 8 cells per radius (bar impedance estimate: ≈ 0.95).
+    # 0.89, 0.92, 0.93 for 4, 6, 8 cells per radius with 2 x 2 particles (bar impedance
+    # estimate: ≈ 0.95), whose runs cost less than half of the default 3 x 3's.
     # 8R of soil (not the presets' 12R): a relief wave from the bottom (at ~3300 m/s) is back
     # at the face after ~50 µs, past this 40 µs run, and the run costs a third less
-    rod_case = dict(cells_per_radius=6, duration=40e-6, soil_depth=0.08)
+    rod_case = dict(cells_per_radius=6, duration=40e-6, soil_depth=0.08, particles_per_cell=2)
     rigid = jaxpen.simulate(problems.inverse_experiment("flat", **rod_case), velocity=276.0).check()
     steel = jaxpen.simulate(problems.inverse_experiment("flat", rod="steel", **rod_case),
                             velocity=276.0).check()
