@@ -143,8 +143,11 @@ ax.plot(vv, analytic.quasi_steady_force(vv, "hemisphere", params, radius=0.01) /
         label="(3.1), Cx = 1")
 ax.set_xlabel("V (m/s)"); ax.set_ylabel("force (kN)"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
 save(fig, "fig4_hemisphere.png")
-ratio = table["shear-free (G = 0, α = 0)"][1] / table["paper's sand"][1]
-print("shear-free / paper's sand, quasi-steady:", np.round(np.asarray(ratio), 3))"""),
+sand = table["paper's sand"]
+for label in ("shear-free (G = 0, α = 0)", "friction 0.3"):
+    for q, name in enumerate(("peak", "quasi-steady")):
+        ratio = np.asarray(table[label][q] / sand[q])
+        print(f"{label} / paper's sand, {name}:", np.round(ratio, 3))"""),
 ]
 
 NOTEBOOKS["04_cone"] = [
@@ -226,7 +229,7 @@ for k in free:
           f"fitted {result.params[k]:12.5g} ± {result.stderr[k]:.2g}")"""),
     new_markdown_cell("The same surrogate fitted to the **MPM** twin (`twin.csv`, the solver at 16 cells "
                       "per radius) cannot recover the truth: the paper's analytic relations are not the "
-                      "solver (its quasi-steady force is ≈ 1.45 × (3.1) at 10 cells per radius), so the "
+                      "solver (its quasi-steady force is ≈ 1.28 × (3.1) at 10 cells per radius), so the "
                       "fitted constants absorb the model-form difference. Calibrate with `model=\"mpm\"` "
                       "(`calibrate.fit_stages`, `make demo`) to fit the solver itself."),
     new_code_cell("""\
