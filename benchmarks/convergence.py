@@ -256,7 +256,8 @@ def piston_history(args):
     for c, row in profile.items():
         print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
     print("\nits axial velocity against the piston's (%), by quarter of its length, face to front")
-    print("| cells/R | next to the face | second | third | next to the front |\n|---|---|---|---|---|")
+    print("| cells/R | next to the face | second | third | next to the front |\n"
+          "|---|---|---|---|---|")
     for c, row in depth_profile.items():
         print(f"| {c} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
     print(f"\nthe same soil at {times[-1]} µs: its mean pressure against the loading curve at "

@@ -1,8 +1,9 @@
 """Benchmark of the MPM solver on the reference case (not a test).
 
 Reference: flat 20 mm rod (R = 10 mm), 276 m/s, constant velocity, 10 cells per radius, 150 µs,
-default sand, APIC on the uniform grid with 2 × 2 particles per cell: a fixed workload, the one the suite's and the demo's
-times are stated against (``--transfer default`` times SimConfig's default transfer instead).
+default sand, APIC on the uniform grid with 2 × 2 particles per cell (:func:`reference_config`):
+a fixed workload, the one the suite's and the demo's times are stated against
+(``--transfer default`` times SimConfig's default transfer on it instead).
 Prints compile time, forward time (median), vmap over 8 velocities, jacfwd over the 6
 calibrated constants, checkpointed grad and the process's peak memory, a resolution study (peak
 and quasi-steady force, cost exponent) and the throughput in particle-steps per second.
@@ -92,8 +93,8 @@ def _with(params, name, value):
 def reference_config(cells: int = 10, transfer=None) -> jaxpen.SimConfig:
     """The reference workload: the flat 20 mm rod at ``cells`` per radius, 150 µs, APIC (or
     ``transfer``) with 2 × 2 particles per cell, the cell's mean dilatation and the linear
-    viscosity at 0.5, the configuration every stated multiple of it was measured against
-    (the solver's defaults have since moved to 3 × 3 particles)."""
+    viscosity at 0.5 (the calibration model's particles; the solver's defaults are 3 × 3 with
+    each particle's own density rate and the viscosity at 1)."""
     from calibrate.model import COARSE_PARTICLES
     return jaxpen.SimConfig(cells_per_radius=cells,
                             transfer=jaxpen.APIC() if transfer is None else transfer,
