@@ -230,7 +230,8 @@ def piston_history(args):
         z, r_p = np.asarray(snap.z[-1]), np.asarray(snap.r[-1])
         v_z = np.asarray(snap.velocity[-1])[:, 1]
         face = depth[sample(1e6 * float(snap.t[-1]))]
-        bulk = (z > face + 4 * h) & (z < shock_speed * float(snap.t[-1]) - 6 * h)
+        front = shock_speed * float(snap.t[-1])  # the exact front, m
+        bulk = (z > face + 4 * h) & (z < front - 6 * h)
         profile[str(c)] = [100 * (float(v_z[bulk & (r_p >= a) & (r_p < a + R / 4)].mean())
                                   / u - 1) for a in (0.0, 0.25 * R, 0.5 * R, 0.75 * R)]
         # the same soil's state against the loading curve: a particle pushed past its final
@@ -240,7 +241,7 @@ def piston_history(args):
         p_b = np.asarray(snap.pressure[-1])[bulk]  # (with the artificial viscosity)
         p_curve = np.asarray(PARAMS.loading_curve(jax.numpy.asarray(rho_b))[0])
         # and its axial velocity by quarter of that length, face to front
-        zb = np.linspace(face + 4 * h, shock_speed * float(snap.t[-1]) - 6 * h, 5)
+        zb = np.linspace(face + 4 * h, front - 6 * h, 5)
         depth_profile[str(c)] = [100 * (float(v_z[(z >= a) & (z < b)].mean()) / u - 1)
                                  for a, b in zip(zb[:-1], zb[1:])]
         state[str(c)] = [100 * float(np.mean(p_b - p_curve)) / p_exact,
@@ -457,10 +458,10 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--body-cut", type=float, metavar="RAMP",
                     help="jaxpen.BodyCut(RAMP): no exchange with the nodes inside the body")
-    ap.add_argument("--particles-per-cell", type=int,
-                    default=jaxpen.SimConfig().particles_per_cell,
+    default = jaxpen.SimConfig()
+    ap.add_argument("--particles-per-cell", type=int, default=default.particles_per_cell,
                     help="material points per cell along each axis (default SimConfig's, "
-                         f"{jaxpen.SimConfig().particles_per_cell})")
+                         f"{default.particles_per_cell})")
     ap.add_argument("--radial-grading", type=_grading, metavar="FINE,GROWTH,CELLS[,REFINE]",
                     help="jaxpen.RadialGrading(FINE nose radii of uniform cells of h / REFINE, "
                          "outer cells GROWTH x h, grown over CELLS cells); the piston stays "
@@ -470,14 +471,13 @@ def main():
                          "extrapolated to the third")
     ap.add_argument("--order", type=float, default=2.0,
                     help="the order the --fillets study extrapolates at (default 2, the demo's)")
-    default = jaxpen.SimConfig()
     ap.add_argument("--viscosity", metavar="LINEAR,QUADRATIC",
                     type=lambda s: tuple(float(x) for x in s.split(",")),
                     default=(default.viscosity_linear, default.viscosity_quadratic),
                     help="the artificial bulk viscosity's coefficients (default SimConfig's, "
                          f"{default.viscosity_linear:g},{default.viscosity_quadratic:g})")
-    ap.add_argument("--volumetric", default=jaxpen.SimConfig().volumetric,
-                    choices=["cell", "particle"],
+    ap.add_argument("--volumetric", default=default.volumetric,
+                    choices=jaxpen.config.DENSITY_RATES,
                     help="the density rate: the cell's mean dilatation or the particle's own")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")

@@ -259,6 +259,8 @@ def _layout(config: SimConfig) -> Layout:
 VELOCITY_RANGE = (1.0, 2000.0)
 #: Body radii accepted, m.
 RADIUS_RANGE = (1e-3, 1.0)
+#: ``SimConfig.volumetric``: the density rate, each particle's own or its cell's mean.
+DENSITY_RATES = ("cell", "particle")
 #: Cone half-angles accepted, degrees: a 5° cone is 11 radii long with a needle tip no
 #: practical grid resolves (Cx 49.8 at 0.5°); above 85° use a flat nose.
 HALF_ANGLE_RANGE = (5.0, 85.0)
@@ -396,7 +398,7 @@ def config_problems(config, velocity=None) -> list[str]:
             problems.append(f"ParticlePenalty needs 0 < stiffness <= 1 (omega dt; stable below 2 "
                             f"with the soil's own stiffness), damping >= 0 and 0 <= half_size <= 1 "
                             f"(got {c!r})")
-    if config.volumetric not in ("cell", "particle"):
+    if config.volumetric not in DENSITY_RATES:
         problems.append(f"volumetric must be 'cell' or 'particle' (got {config.volumetric!r})")
     if not (np.isfinite(config.mass_floor) and config.mass_floor >= 0):
         problems.append(f"mass_floor must be a finite number >= 0 (got {config.mass_floor!r})")
