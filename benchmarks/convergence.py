@@ -56,6 +56,8 @@ PARAMS = jaxpen.SandParams()
 R = 0.01
 CONTACTS = {
     "penalty": jaxpen.ParticlePenalty(),
+    # the penalty of earlier versions, its frequency 0.5 / dt (the older tables' contact)
+    "penalty-step": jaxpen.ParticlePenalty(follows_step=True),
     "band": jaxpen.NodeBandContact(),
     "detected": jaxpen.ParticleDetectedNodeContact(),
 }

@@ -4,8 +4,8 @@ The study of ``benchmarks/README.md`` ("The time step"), in six parts:
 
 * ``parts``: the flat nose at 200 m/s, 4 cells per radius, the calibration model's configuration
   (``calibrate.MPMModel``, with the sharp flat edge) with APIC on the uniform grid, at three
-  steps, with one part of the scheme switched at a time: contact (fixed spring frequency, node
-  band), artificial viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no
+  steps, with one part of the scheme switched at a time: contact (a spring frequency that
+  follows the step, node band), artificial viscosity, density rate, transfer (PIC/FLIP, pure PIC), soil (almost no
   strength or shear modulus, no hysteresis).  What grows with the number of steps is the
   particle–grid transfer's smoothing.
 * ``transfers``: the same case at cfl 0.5 and 0.1 with each particle-grid transfer
@@ -100,7 +100,8 @@ def part_parts():
           "(1 µs / k, output interval 1 µs)")
     variants = [
         ("default", {}, PAPER, (4, 6, 13)),
-        ("penalty at a fixed spring frequency", "omega", PAPER, (4, 6, 13)),
+        ("penalty following the step (0.5 / dt)",
+         dict(contact=jaxpen.ParticlePenalty(follows_step=True)), PAPER, (4, 6, 13)),
         ("node-band contact", dict(contact=jaxpen.NodeBandContact()), PAPER,
          (4, 6, 13)),
         ("no artificial viscosity", dict(viscosity_linear=0.0, viscosity_quadratic=0.0), PAPER,
@@ -118,10 +119,7 @@ def part_parts():
         for k in steps:
             dt = 1e-6 / k
             kw = dict(dt=dt, output_interval=1e-6, cfl=1.0)
-            if overrides == "omega":  # the spring frequency of the 250 ns step at every step
-                kw["contact"] = jaxpen.ParticlePenalty(stiffness=0.5 * dt / 250e-9)
-            else:
-                kw.update(overrides)
+            kw.update(overrides)
             cfg, width = _model_config(4, "flat", 200.0, **{**APIC_UNIFORM, **kw})
             peak, qs, _ = _forces(cfg, params, 200.0, width)
             cells.append(f"{layout(cfg).dt * 1e9:5.0f} ns: {peak:6.1f} / {qs:6.1f}")

@@ -159,6 +159,18 @@ def cfl_time_step(config: SimConfig, wave_speed=None):
     return config.cfl * smallest_cell(config) / (c + config.max_velocity)
 
 
+def limit_step(config: SimConfig, dt=None):
+    """The CFL-limit step ``h_min / (c + max_velocity)`` of a run (its step at cfl 1), s: the
+    grid's own time scale, which the step taken does not change.  With
+    ``config.soil_time_step`` it is the trial soil's, ``dt / cfl`` of the run's traced step
+    ``dt``; otherwise the static estimate of :func:`max_wave_speed`, whatever ``config.dt``."""
+    if config.soil_time_step:
+        if dt is None:
+            raise ValueError("limit_step of a soil_time_step run needs its traced step dt")
+        return dt / config.cfl
+    return cfl_time_step(config) / config.cfl
+
+
 def smallest_cell(config: SimConfig) -> float:
     """The smallest cell size, m: ``h``, or a refined radial grading's ``h / refinement``."""
     grading = config.radial_grading
@@ -394,10 +406,18 @@ def config_problems(config, velocity=None) -> list[str]:
                         f"ParticleDetectedNodeContact()), got {config.contact!r}")
     elif isinstance(config.contact, ParticlePenalty):
         c = config.contact
-        if not (0 < c.stiffness <= 1.0 and c.damping >= 0 and 0 <= c.half_size <= 1.0):
-            problems.append(f"ParticlePenalty needs 0 < stiffness <= 1 (omega dt; stable below 2 "
-                            f"with the soil's own stiffness), damping >= 0 and 0 <= half_size <= 1 "
-                            f"(got {c!r})")
+        # omega dt = stiffness x the step's fraction of the CFL limit: at most cfl, or with a
+        # fixed dt its own fraction (kept <= 1: stable below 2 with the soil's own stiffness)
+        fraction = 0.5 if c.follows_step else config.cfl
+        if config.dt is not None and 0 < config.cfl <= 1 and not c.follows_step:
+            with jax.ensure_compile_time_eval():
+                fraction = config.dt / float(limit_step(config))
+        if not (0 < c.stiffness and c.stiffness * fraction <= 1.0 + 1e-12 and c.damping >= 0
+                and 0 <= c.half_size <= 1.0):
+            problems.append(f"ParticlePenalty needs 0 < stiffness with stiffness x (the step's "
+                            f"fraction of the CFL limit, here {fraction:.3g}) <= 1 (omega dt; "
+                            f"stable below 2 with the soil's own stiffness), damping >= 0 and "
+                            f"0 <= half_size <= 1 (got {c!r})")
     if config.volumetric not in DENSITY_RATES:
         problems.append(f"volumetric must be 'cell' or 'particle' (got {config.volumetric!r})")
     if not (np.isfinite(config.mass_floor) and config.mass_floor >= 0):

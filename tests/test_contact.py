@@ -65,13 +65,14 @@ def test_particle_detected_nodes_engage_by_touching_fraction():
     np.testing.assert_array_equal(np.asarray(w), [1.0, 0.0, 1.0])
 
 
-def _penalty(x, v, friction=0.0, contact=jaxpen.ParticlePenalty(), body=FLAT, rho=1760.0):
+def _penalty(x, v, friction=0.0, contact=jaxpen.ParticlePenalty(), body=FLAT, rho=1760.0,
+             dt=1e-7, limit_step=2e-7):
     x = jnp.atleast_2d(jnp.asarray(x, float))
     v = jnp.atleast_2d(jnp.asarray(v, float))
     n = x.shape[0]
     mass = jnp.full((n,), 1e-6)
     return contact.particle_force(body, x, v, mass, jnp.full((n,), rho), 1760.0, friction,
-                                  dt=1e-7, spacing=0.5e-3)
+                                  dt=dt, spacing=0.5e-3, limit_step=limit_step)
 
 
 def test_penalty_pushes_overlapping_particles_out_along_the_normal_only():
@@ -86,11 +87,26 @@ def test_penalty_pushes_overlapping_particles_out_along_the_normal_only():
     assert f[2, 1] > 0 and f[2, 0] == 0.0  # +z, out of the flat face
     assert f[3, 0] > 0 and abs(f[3, 1]) < 1e-12 * f[3, 0]  # radially out of the cylinder
     np.testing.assert_allclose(np.asarray(loads.normal), np.hypot(f[:, 0], f[:, 1]), rtol=1e-12)
-    # spring: m (stiffness/dt)² (delta - eps/2) on the linear part of the ramp
+    # spring: m (stiffness / limit_step)² (delta - eps/2) on the linear part of the ramp
     c = jaxpen.ParticlePenalty()
-    k = 1e-6 * (c.stiffness / 1e-7) ** 2
+    k = 1e-6 * (c.stiffness / 2e-7) ** 2
     delta, eps = 0.1 * spacing, 0.025 * spacing
     np.testing.assert_allclose(f[2, 1], k * (delta - 0.5 * eps), rtol=1e-12)
+
+
+def test_penalty_spring_and_dashpot_do_not_follow_the_step():
+    # The contact's frequency is the grid's (stiffness / limit_step): the same overlap and
+    # approach give the same normal force at any step, while the friction's stick limit
+    # (stop the slip within one step) does follow the step.
+    x = [[0.004, 0.4 * 0.5e-3]] * 2
+    v = [[0.0, 0.0], [1e-3, 100.0]]  # approaching at 100 m/s; resting on the face, tiny slip
+    long, short = (_penalty(x, v, friction=0.3, dt=dt) for dt in (2e-7, 2e-8))
+    np.testing.assert_allclose(np.asarray(short.normal), np.asarray(long.normal), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(short.force)[1, 0], 10 * np.asarray(long.force)[1, 0],
+                               rtol=1e-12)
+    # and a shorter CFL-limit step (finer cells) makes it stiffer
+    fine = _penalty(x, v, limit_step=1e-7)
+    assert np.all(np.asarray(fine.normal) > np.asarray(long.normal))
 
 
 def test_penalty_is_never_adhesive_and_detaches():

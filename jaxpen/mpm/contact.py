@@ -89,8 +89,8 @@ class AbstractContact(eqx.Module):
     constants are traced, so neither recompiles.
     """
 
-    def particle_force(self, body: Body, x, v, mass, rho, rho0, friction, dt, spacing
-                       ) -> ParticleLoads | None:
+    def particle_force(self, body: Body, x, v, mass, rho, rho0, friction, dt, spacing,
+                       limit_step) -> ParticleLoads | None:
         """Contact forces on the particles, or ``None`` when the contact acts on the grid only.
 
         Args:
@@ -101,6 +101,9 @@ class AbstractContact(eqx.Module):
             friction: Coulomb coefficient, dimensionless.
             dt: time step, s.
             spacing: initial particle spacing ``h / particles_per_cell``, m.
+            limit_step: the run's CFL-limit step ``h_min / (c + V)`` (its step at cfl 1), s,
+                :func:`jaxpen.config.limit_step`: a time scale of the grid that the step
+                taken does not change.
         """
         return None
 
@@ -198,38 +201,45 @@ class ParticlePenalty(AbstractContact):
     A particle of half-size ``a = spacing/2 · sqrt(rho0/rho)`` overlapping the body by
     ``delta = a - phi > 0`` (``phi`` its SDF) is pushed out along the SDF normal by
 
-    ``f_n = k · ramp(delta) + c · max(-u_n, 0)``,  ``k = m (stiffness / dt)²``,
-    ``c = 2 · damping · m · stiffness / dt``,
+    ``f_n = k · ramp(delta) + c · max(-u_n, 0)``,  ``k = m omega²``,  ``c = 2 · damping · m ·
+    omega``,  ``omega = stiffness / limit_step``,
 
     with ``ramp`` C¹ (quadratic over the first ``eps = 0.025 spacing`` of overlap, linear
     beyond), so the activation is smooth, and ``u_n`` the particle's normal velocity relative
     to the body; the dashpot is switched on linearly over the same ``eps``, so the force is
-    continuous in the particle's position and velocity.  The
-    spring's frequency is ``stiffness / dt``: with ``stiffness`` 0.5 the contact oscillator is
-    well inside the explicit limit ``omega dt < 2`` (no time-step bound of its own), and the
-    overlap under a pressure ``p`` is ``p dt² / (rho · spacing · stiffness²)``, i.e. a few
-    percent of the particle at the pressures of a 300 m/s impact, O(h) as the step shrinks.
-    ``damping`` is the fraction of critical damping of the contact oscillator (1: the
-    particle does not bounce off the body).  ``half_size`` is the particle's half-width as a
-    fraction of its initial spacing (0.5: the particle's own edge touches the surface; 0: its
-    centre does, for the error budget).  Friction is
-    Coulomb, regularised as the viscous force that stops the slip within one step and capped
+    continuous in the particle's position and velocity.  The spring's frequency is set by the
+    grid, not by the step: ``limit_step`` is the run's CFL-limit step ``h_min / (c + V)``, so
+    ``omega dt = stiffness · cfl``, inside the explicit limit ``omega dt < 2`` at any step (no
+    time-step bound of its own).  A frequency ``stiffness / dt`` instead would make the contact
+    stiffer as the step shrinks and engage the soil in a fixed number of steps, so in less time:
+    at 6 cells per radius the flat nose's first microsecond took a third more impulse at cfl 0.1
+    than at 0.5 (``benchmarks/convergence.py --cfls``).  The overlap under a pressure ``p`` is
+    ``p limit_step² / (rho · spacing · stiffness²)``, a few percent of the particle at the
+    pressures of a 300 m/s impact, O(h) as the cells shrink.  ``damping`` is the fraction of
+    critical damping of the contact oscillator (1: the particle does not bounce off the body).
+    ``follows_step=True`` gives the frequency of earlier versions, ``omega = stiffness / (2 dt)``
+    (the same as the default at cfl 0.5 up to the rounding of the step to the output interval;
+    the tables measured with it say so).
+    ``half_size`` is the particle's half-width as a fraction of its initial spacing (0.5: the
+    particle's own edge touches the surface; 0: its centre does, for the error budget).  Friction
+    is Coulomb, regularised as the viscous force that stops the slip within one step and capped
     by the cone: ``f_t = -clip(m u_t / dt, -k_f f_n, k_f f_n)`` (finite gradients at zero
     slip).  The normal force is compressive only, so the soil detaches freely.
     """
 
-    stiffness: float = eqx.field(static=True, default=0.5, converter=float)
+    stiffness: float = eqx.field(static=True, default=1.0, converter=float)
     damping: float = eqx.field(static=True, default=1.0, converter=float)
     half_size: float = eqx.field(static=True, default=0.5, converter=float)
+    follows_step: bool = eqx.field(static=True, default=False, converter=bool)
 
-    def particle_force(self, body, x, v, mass, rho, rho0, friction, dt, spacing):
+    def particle_force(self, body, x, v, mass, rho, rho0, friction, dt, spacing, limit_step):
         gap, phi, n_r, n_z = _particle_gap(body, x, rho, rho0, spacing, 0.0, self.half_size)
         delta = -gap
         eps = 0.025 * spacing
         pos = delta > 0
         ramp = jnp.where(pos, jnp.where(delta < eps, 0.5 * delta**2 / eps, delta - 0.5 * eps),
                          0.0)
-        omega = self.stiffness / dt
+        omega = 0.5 * self.stiffness / dt if self.follows_step else self.stiffness / limit_step
         u_r, u_z = v[:, 0], v[:, 1] - body.velocity
         u_n = u_r * n_r + u_z * n_z
         # The dashpot acts only while the particle overlaps and approaches (never adhesive),

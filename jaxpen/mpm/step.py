@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import safe_sqrt
-from ..config import SimConfig, layout
+from ..config import SimConfig, layout, limit_step
 from .contact import Body, bin_pressure
 from .shapes import stencil
 from .transfers import g2p, p2g
@@ -113,7 +113,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     contact = config.contact
     spacing = h / config.particles_per_cell
     loads = contact.particle_force(body, P.x, P.v, P.mass, P.rho, params.rho0, dynamic.friction,
-                                   dt, spacing)
+                                   dt, spacing, limit_step(config, dt))
     touching = contact.particle_touching(body, P.x, P.rho, params.rho0, dt, spacing)
 
     # --- particle to grid ------------------------------------------------------------------
