@@ -81,6 +81,10 @@ def _model_config(resolution, nose, velocity, params=PAPER, **overrides):
     model = calibrate.MPMModel(resolution=resolution, dtype="float32", flat_edge_fillet=0.0)
     cfg = model.config(nose, 30.0 if nose == "cone" else 0.0, R, np.array([velocity]),
                        wave_speed=model.wave_speed_level(velocity, params))
+    if "dt" in overrides:
+        # a fixed step is the layout's: the model's own steps at its soil's limit, whatever
+        # dt says, so the step must not follow the soil here
+        overrides = {"soil_time_step": False, **overrides}
     return dataclasses.replace(cfg, **overrides), model.filter_width
 
 

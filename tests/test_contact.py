@@ -2,6 +2,8 @@
 cone, detachment, compressive-only forces, smooth activation, finite gradients at rest and at
 zero slip; and the momentum balance of a whole run for each treatment."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -186,3 +188,18 @@ def test_invalid_contact_and_scheme_settings_are_refused(field, value, message):
     cfg = jaxpen.SimConfig(**{**TINY, field: value})
     with pytest.raises(ValueError, match=message):
         cfg.validate()
+
+
+def test_the_first_microseconds_impulse_does_not_follow_the_step():
+    # The flat nose's first 3 µs at 4 cells/R, cfl 0.5 and 0.2: with the penalty's frequency
+    # the grid's, the impulse changes by 1.6 %; a frequency 0.5 / dt (follows_step) engages the
+    # face's soil in a fixed number of steps, so faster at the short step, and gives +9.2 %.
+    def impulse(cfl, contact):
+        cfg = jaxpen.problems.inverse_experiment(jaxpen.FlatNose(R), cells_per_radius=4, cfl=cfl,
+                                                 contact=contact)
+        cfg = dataclasses.replace(cfg, duration=3e-6, container_radius=2 * R, soil_depth=3 * R)
+        res = jaxpen.simulate(cfg, jaxpen.SandParams(), 276.0).check()
+        return float(np.sum(np.asarray(res.force))) * cfg.output_interval
+
+    grid = jaxpen.ParticlePenalty()
+    assert abs(impulse(0.2, grid) / impulse(0.5, grid) - 1) < 0.04
