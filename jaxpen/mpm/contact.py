@@ -217,9 +217,9 @@ class ParticlePenalty(AbstractContact):
     ``p limit_step² / (rho · spacing · stiffness²)``, a few percent of the particle at the
     pressures of a 300 m/s impact, O(h) as the cells shrink.  ``damping`` is the fraction of
     critical damping of the contact oscillator (1: the particle does not bounce off the body).
-    ``follows_step=True`` gives the frequency of earlier versions, ``omega = stiffness / (2 dt)``
+    ``follows_step=True`` gives a frequency that follows the step, ``omega = stiffness / (2 dt)``
     (the same as the default at cfl 0.5 up to the rounding of the step to the output interval;
-    the tables measured with it say so).
+    kept to reproduce the tables measured with it, which say so).
     ``half_size`` is the particle's half-width as a fraction of its initial spacing (0.5: the
     particle's own edge touches the surface; 0: its centre does, for the error budget).  Friction
     is Coulomb, regularised as the viscous force that stops the slip within one step and capped
