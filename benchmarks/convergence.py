@@ -56,7 +56,7 @@ PARAMS = jaxpen.SandParams()
 R = 0.01
 CONTACTS = {
     "penalty": jaxpen.ParticlePenalty(),
-    # the penalty whose frequency follows the step, 0.5 / dt (the contact of the tables that name it)
+    # the penalty whose frequency follows the step, 0.5 / dt (the tables that name it)
     "penalty-step": jaxpen.ParticlePenalty(follows_step=True),
     "band": jaxpen.NodeBandContact(),
     "detected": jaxpen.ParticleDetectedNodeContact(),
