@@ -6,8 +6,8 @@ The study of ``benchmarks/README.md`` ("The time step"), in six parts:
   (``calibrate.MPMModel``, with the sharp flat edge) with APIC on the uniform grid, at three
   steps, with one part of the scheme switched at a time: contact (a spring frequency that
   follows the step, node band), artificial viscosity, density rate, transfer (PIC/FLIP, pure
-  PIC), soil (almost no strength or shear modulus, no hysteresis).  What grows with the number of steps is the
-  particle–grid transfer's smoothing.
+  PIC), soil (almost no strength or shear modulus, no hysteresis).  What grows with the number
+  of steps is the particle–grid transfer's smoothing.
 * ``transfers``: the same case at cfl 0.5 and 0.1 with each particle-grid transfer
   (``SimConfig(transfer=...)``): which of them removes the dependence on the step.
 * ``long``: the same case at steps up to 750 ns (output interval 3 µs so that they divide it).

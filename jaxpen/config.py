@@ -406,12 +406,10 @@ def config_problems(config, velocity=None) -> list[str]:
                         f"ParticleDetectedNodeContact()), got {config.contact!r}")
     elif isinstance(config.contact, ParticlePenalty):
         c = config.contact
-        # omega dt = stiffness x the step's fraction of the CFL limit: at most cfl, or with a
-        # fixed dt its own fraction (kept <= 1: stable below 2 with the soil's own stiffness)
+        # omega dt = stiffness x the step's fraction of the CFL limit, at most cfl (a fixed dt
+        # is checked below to be within cfl of the limit), or 1/2 when the frequency follows the
+        # step; kept <= 1: stable below 2 with the soil's own stiffness
         fraction = 0.5 if c.follows_step else config.cfl
-        if config.dt is not None and 0 < config.cfl <= 1 and not c.follows_step:
-            with jax.ensure_compile_time_eval():
-                fraction = config.dt / float(limit_step(config))
         if not (0 < c.stiffness and c.stiffness * fraction <= 1.0 + 1e-12 and c.damping >= 0
                 and 0 <= c.half_size <= 1.0):
             problems.append(f"ParticlePenalty needs 0 < stiffness with stiffness x (the step's "

@@ -203,3 +203,10 @@ def test_the_first_microseconds_impulse_does_not_follow_the_step():
 
     grid = jaxpen.ParticlePenalty()
     assert abs(impulse(0.2, grid) / impulse(0.5, grid) - 1) < 0.04
+
+
+def test_a_fixed_step_with_the_soil_step_is_refused_by_its_own_message():
+    # the penalty's stiffness check must not fail first on the soil step's missing dt
+    cfg = jaxpen.SimConfig(**{**TINY, "soil_time_step": True, "dt": 1e-7, "wave_speed": 3000.0})
+    with pytest.raises(ValueError, match="give one of them"):
+        cfg.validate()
