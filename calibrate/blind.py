@@ -4,8 +4,8 @@ Rows the fit never saw test the fitted model where a twin experiment cannot: a m
 reproduces the data it was tuned on predicts nothing.  :func:`predict_held_out` fits a model to
 the other rows (:func:`calibrate.fit`), runs it at the answer for the held-out ones, and
 propagates the constants' covariance (the fit's reported standard errors and correlations) to
-each prediction through forward differences of the model at the answer (one more run of the
-held-out tests per constant).  SI units throughout.
+each prediction through central differences of the model at the answer, a standard error of
+each constant wide (two more runs of the held-out tests per constant).  SI units throughout.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
         ValueError: no row held out, none left to fit, or ``model`` cannot predict a
             held-out row.
     """
-    from .fit import DIFFERENCE_STEP, _Evaluator, fit
+    from .fit import _Evaluator, error_steps, fit
     from .space import ParameterSpace
     from jaxpen import SandParams
 
@@ -114,9 +114,11 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
     space = ParameterSpace(result.free, base, fit_kwargs.get("bounds"))
     u = np.asarray(result.u, dtype=float)
     if progress:
-        print(f"predicting {len(held)} held-out rows at the answer ({len(u)} more runs of them "
-              "for their sensitivities)", flush=True)
-    r, J = _Evaluator(held, model, space).residuals_and_difference_jacobian(u, DIFFERENCE_STEP)
+        print(f"predicting {len(held)} held-out rows at the answer ({2 * len(u)} more runs of "
+              "them for their sensitivities)", flush=True)
+    # (central differences a standard error of each constant wide, from the fit's Jacobian)
+    r, J = _Evaluator(held, model, space).residuals_and_difference_jacobian(
+        u, error_steps(result.jacobian_u), central=True)
     unc = held.uncertainties
     predicted = held.values - r * unc
     # the covariance the fit reports (its standard errors and correlations, physical units;

@@ -378,8 +378,8 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
             counts.append((evaluation(stage.check_model, rows), 1))
             how += f", {stage.check_model.resolution} cells/R at the answer"
         if stage.jacobian_at_answer and stage.jacobian != "exact":  # the errors' differences
-            counts.append((one, k))
-            how += ", differences at the answer"
+            counts.append((one, 2 * k))
+            how += ", central differences at the answer"
         for m in parts(stage.model):
             tangents[id(m)] = max(tangents.get(id(m), 0), k if jacfwd else 0)
         runs = sum(r * c for (r, _), c in counts)

@@ -18,8 +18,10 @@ holds M, B and G at the paper's values, here the truth.  From a start 30 % off, 
 2. the solver at 4 and 7 cells per radius Richardson-extrapolated to the data's resolution
    (:class:`calibrate.ExtrapolatedModel`, order ``--order``, default 2), from a Jacobian by
    forward differences at 4 cells per radius, then Broyden-updated (re-measured by its own
-   differences where a step is rejected), ten iterations at most;
-   the standard errors then come from forward differences of this model at the answer, and
+   differences where a step is rejected), ten iterations at most, fewer once a step gains
+   less than 0.1 in χ² (``calibrate.fit.CONVERGED_CHI2``);
+   the standard errors then come from central differences of this model at the answer, each
+   a standard error wide, and
    one run at ``--check-resolution`` (default 10) cells per radius there gives the pair 7, 10
    whose extrapolation is the second estimate of the discretisation uncertainty
    (:func:`calibrate.stages.mpm_chain`, which builds ``jaxpen-calibrate --model mpm``'s
@@ -59,6 +61,7 @@ import numpy as np  # noqa: E402
 
 from calibrate.compilation import CompilationCounter, enable_cache  # noqa: E402
 from calibrate.console import brief, report_line  # noqa: E402
+from calibrate.fit import CONVERGED_CHI2  # noqa: E402
 from calibrate.stages import (MPM_CHECK_RESOLUTION, MPM_ORDER, MPM_RESOLUTIONS,  # noqa: E402
                               SURROGATE_BUDGET, mpm_chain)
 
@@ -176,7 +179,8 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
             base=true_params, initial_jacobian=final.jacobian_u, refresh_jacobian=True,
             max_iter=BLIND_BUDGET,
             state_dir=os.path.join(a.out, "blind"), resume=a.resume,
-            progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6)
+            progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6,
+            chi2_tol=CONVERGED_CHI2)
         with open(os.path.join(a.out, "blind", "prediction.json"), "w") as fh:
             json.dump(blind.to_json(), fh, indent=1)
     print(f"demo total: {time.perf_counter() - t0 - extras:.0f} s (MPM calibration, "
@@ -190,7 +194,7 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     print()
     print(summary_table(final, start=start, true=true, discretisation=staged.discretisation))
     print("stat. err: the linearised standard error of the last stage (the data's noise)"
-          + (", from forward differences of its model at the answer" if final.stderr_broyden
+          + (", from central differences of its model at the answer" if final.stderr_broyden
              else "") + "; comb.: stat. and discr. err in quadrature")
     if final.stderr_broyden:
         print("  (the Broyden-updated Jacobian the fit ended with gave "

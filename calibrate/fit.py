@@ -152,32 +152,45 @@ class _Evaluator:
         self._last = (u_np.copy(), r, J)
         return r, J
 
-    def difference_jacobian(self, u, r, step: float):
-        """The forward-difference Jacobian at ``u`` from its known residuals ``r``: one
-        forward evaluation per constant (see :meth:`residuals_and_difference_jacobian`)."""
-        return self.residuals_and_difference_jacobian(u, step, r=np.asarray(r, dtype=float))[1]
+    def difference_jacobian(self, u, r, step, central: bool = False):
+        """The difference Jacobian at ``u`` from its known residuals ``r`` (see
+        :meth:`residuals_and_difference_jacobian`)."""
+        return self.residuals_and_difference_jacobian(u, step, r=np.asarray(r, dtype=float),
+                                                      central=central)[1]
 
-    def residuals_and_difference_jacobian(self, u, step: float, r=None):
-        """Residuals at ``u`` and their forward-difference Jacobian, ``(J)_ij = (r_i(u + step
-        e_j) - r_i(u)) / step`` (a step away from the usable soils' edge is taken backwards):
-        one forward evaluation per constant (``step`` in ``u``, log / logit units), all
-        through one compilation that covers every point, where ``jacfwd`` costs a compilation
-        of its own and 2-4 forward runs per constant."""
+    def residuals_and_difference_jacobian(self, u, step, r=None, central: bool = False):
+        """Residuals at ``u`` and their difference Jacobian, ``step`` in ``u`` (log / logit
+        units; one for all, or one per constant).
+
+        Forward (``central=False``): ``J_ij = (r_i(u + h_j e_j) - r_i(u)) / h_j``, one
+        evaluation per constant.  Central: ``(r_i(u + h_j e_j / 2) - r_i(u - h_j e_j / 2)) /
+        h_j``, two per constant, free of the first-order error a long step has.  A difference
+        that would leave the usable soils is taken one-sided, away from their edge.  Every
+        point runs through one compilation that covers them all, where ``jacfwd`` costs a
+        compilation of its own and 2-4 forward runs per constant."""
         u = np.asarray(u, dtype=float)
-        points, steps = [], []
-        for e in np.eye(len(u)):
-            h = step if not self.soil_problems(u + step * e) else -step
-            points.append(u + h * e)
-            steps.append(h)
-        keys = [self._key(p) for p in [u] + points]
-        key = self.model.covering_key(keys)
+        pairs = []  # (point, point it is differenced against (None: u), its length)
+        for e, h in zip(np.eye(len(u)), np.broadcast_to(np.asarray(step, float), u.shape)):
+            ahead, behind = u + 0.5 * h * e, u - 0.5 * h * e
+            if central and not (self.soil_problems(ahead) or self.soil_problems(behind)):
+                pairs.append((ahead, behind, h))
+            elif not self.soil_problems(u + h * e):
+                pairs.append((u + h * e, None, h))
+            else:
+                pairs.append((u - h * e, None, -h))
+        points = [p for a, b, _ in pairs for p in (a, b) if p is not None]
+        key = self.model.covering_key([self._key(p) for p in [u] + points])
         (_, _, res_jit, _), _ = self._functions(u, None if key is NO_COVER else key)
-        if r is None:
-            r = np.asarray(res_jit(jnp.asarray(u)))
-        J = np.empty((len(r), len(u)))
-        for j, (p, h) in enumerate(zip(points, steps)):
+
+        def at(p):
             fn = res_jit if key is not NO_COVER else self._functions(p)[0][2]
-            J[:, j] = (np.asarray(fn(jnp.asarray(p))) - r) / h
+            return np.asarray(fn(jnp.asarray(p)))
+
+        if r is None:
+            r = at(u)
+        J = np.empty((len(r), len(u)))
+        for j, (a, b, h) in enumerate(pairs):
+            J[:, j] = (at(a) - (r if b is None else at(b))) / h
         return r, J
 
     def soil_problems(self, u) -> list[str]:
@@ -199,7 +212,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         optimizer: str = "lm", max_iter: int = 50, state_dir: str | None = None,
         resume: bool = False, progress: bool = True, learning_rate: float = 0.05,
         ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, rcond: float = 1e-8,
-        skip_unsupported: bool = True, bounds: dict | None = None,
+        chi2_tol: float | None = None, skip_unsupported: bool = True,
+        bounds: dict | None = None,
         callback: Callable | None = None, jacobian: str = "exact",
         initial_jacobian=None, initial_jacobian_residuals=None,
         difference_model: Model | None = None, jacobian_at_answer: bool = False,
@@ -218,6 +232,11 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             where the state is saved after each one; continue from it; a bar or line each.
         ftol, xtol, gtol: LM stops when the loss decrease (relative), the step or the gradient
             in ``u`` (max-norms) falls below these.
+        chi2_tol: LM also stops once an accepted step lowered χ² (twice the loss) by less than
+            this and a Gauss–Newton step from there would lower it by less too: what is left to
+            gain is a fraction of a standard error (:data:`CONVERGED_CHI2`, a tenth of the
+            Δχ² = 1 that one standard error spans, for a model too costly or too rough to
+            converge to round-off).  ``None``: off.
         rcond: singular values below ``max(rcond × max, 1)`` mark undetermined directions.
         skip_unsupported, bounds: drop the rows the model cannot predict (else raise);
             overrides of the transform bounds (:class:`ParameterSpace`).
@@ -228,8 +247,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             step :data:`DIFFERENCE_STEP`, of ``difference_model`` if given).
         initial_jacobian, initial_jacobian_residuals: an inherited ``(rows, free)`` Jacobian in
             ``u``; its model's residuals at ``start`` scale it row by row to this model's forces.
-        jacobian_at_answer: with ``"broyden"`` / ``"difference"``, the errors from forward
-            differences of ``model`` at the answer (a run per constant), not the path's.
+        jacobian_at_answer: with ``"broyden"`` / ``"difference"``, the errors from central
+            differences of ``model`` at the answer (two runs per constant), not the path's,
+            each one standard error of its constant wide (:func:`error_steps`).
         refresh_jacobian: with ``"broyden"`` / ``"difference"``, a rejected step replaces the
             updated Jacobian by forward differences of ``model`` at the current point (a run
             per constant, once per accepted point, not in the last iteration): a secant
@@ -299,7 +319,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             r_old = r_old if r_old.shape == (len(used),) else None
         state = runner(optimizer, u0, trial, ev, max_iter, state_path, saved, fingerprint,
                        reporter, callback, learning_rate=learning_rate, ftol=ftol, xtol=xtol,
-                       gtol=gtol, start_values={n: float(v) for n, v in
+                       gtol=gtol, chi2_tol=chi2_tol, start_values={n: float(v) for n, v in
                                                 space.to_physical(jnp.asarray(u0)).items()},
                        broyden=jacobian != "exact", J0=J0, J0_residuals=r_old,
                        difference_step=DIFFERENCE_STEP if jacobian == "difference" else None,
@@ -313,9 +333,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
                         optimizer, time.perf_counter() - t_start)
     if jacobian_at_answer and "J" in state:
         if progress:
-            print(f"  the Jacobian at the answer: {len(u)} forward differences of "
-                  f"{model.label}", flush=True)
-        J = ev.difference_jacobian(u, state["r"], DIFFERENCE_STEP)  # (r at u: the fit's)
+            print(f"  the Jacobian at the answer: {len(u)} central differences of "
+                  f"{model.label}, each a standard error wide ({2 * len(u)} runs)", flush=True)
+        steps = error_steps(np.asarray(state["J"], dtype=float))
+        J = ev.difference_jacobian(u, state["r"], steps, central=True)  # (r at u: the fit's)
         at_answer = dict(state, J=J, J_kind="difference")
         broyden = result.stderr
         result = _summarise(u, at_answer, used, model, space, ev, rcond, skipped,
@@ -394,6 +415,34 @@ MAX_STEP = 3.0
 #: "The starting Jacobian")
 DIFFERENCE_STEP = 0.01
 
+#: ``fit(chi2_tol=...)`` of the MPM stages: a step that lowers χ² by 0.1 moves the constants by
+#: about a third of a standard error at most (Δχ² = δᵀJᵀJδ near the optimum), so the fit has
+#: converged to well within its errors.  Statistics sets it, not any data set.
+CONVERGED_CHI2 = 0.1
+
+
+def error_steps(J, floor: float = DIFFERENCE_STEP) -> np.ndarray:
+    """Difference steps in ``u`` of one standard error each, from a Jacobian ``J``
+    ``(rows, free)`` of the normalised residuals (the stated uncertainties: ``(JᵀJ)⁻¹``'s
+    diagonal).
+
+    The errors a Jacobian gives describe the loss over about a standard error, so that is the
+    secant to take (centred, so that its length adds no first-order error): a particle
+    method's forces are rough in the constants on shorter scales
+    (a 0.01 step's columns differ from ``jacfwd``'s by up to a third at the demo's start,
+    benchmarks/README.md, "The starting Jacobian"), and a Jacobian from such short differences
+    changes with every small move of the answer.  Each step is at least ``floor`` and at most
+    1 (a constant known to worse than 100 % is undetermined anyway)."""
+    J = np.asarray(J, dtype=float)
+    _, S, Vt = np.linalg.svd(J, full_matrices=True)
+    S = np.concatenate([S, np.zeros(J.shape[1] - S.size)])  # (fewer rows than constants)
+    weight = Vt.T**2  # (constant, direction)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # a direction the data do not see (S = 0, or round-off) gives its constants no bound
+        inverse = np.where(S > 1e-10 * S.max(initial=0.0), 1.0 / S**2, np.inf)
+        variance = np.where(weight > 1e-24, weight * inverse[None, :], 0.0).sum(axis=1)
+    return np.clip(np.sqrt(variance), floor, 1.0)
+
 #: refused trials (constants that are not a usable soil) within one LM iteration before the
 #: fit stops on the edge of the usable soils
 _MAX_REFUSALS = 30
@@ -409,10 +458,17 @@ def _scaled_jacobian(J, tests, r, r_other):
     return J * np.where(ok, ratio, 1.0)[:, None]
 
 
+def _gauss_newton_gain(J, r) -> float:
+    """The loss decrease an undamped Gauss–Newton step would predict from residuals ``r`` and
+    their Jacobian ``J``: ``½ gᵀ (JᵀJ)⁺ g`` with ``g = Jᵀ r``."""
+    g = J.T @ r
+    return 0.5 * float(g @ np.linalg.pinv(J.T @ J) @ g)
+
+
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
-            ftol, xtol, gtol, start_values, max_step=MAX_STEP, broyden=False, J0=None,
-            J0_residuals=None, difference_step=None, difference_ev=None, refresh=False,
-            **__):
+            ftol, xtol, gtol, start_values, chi2_tol=None, max_step=MAX_STEP, broyden=False,
+            J0=None, J0_residuals=None, difference_step=None, difference_ev=None,
+            refresh=False, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
@@ -540,6 +596,11 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                     state["converged"], state["message"] = True, "step below xtol"
                 elif np.max(np.abs(g_new)) < gtol:
                     state["converged"], state["message"] = True, "gradient below gtol"
+                elif (chi2_tol is not None and 2.0 * decrease < chi2_tol
+                      and 2.0 * _gauss_newton_gain(J, r) < chi2_tol):
+                    state["converged"] = True
+                    state["message"] = (f"converged within its errors: the last step and a "
+                                        f"Gauss-Newton one lower chi^2 by less than {chi2_tol:g}")
             else:
                 state["lam"] = lam * nu
                 state["nu"] = nu * 2.0

@@ -152,7 +152,8 @@ def _markdown(result: FitResult, tests: TestSet, start, true, plots, staged=None
                   + (" ..." if len(result.skipped) > 10 else ""))
         md.append("")
     jacobian = {"exact": "`jacfwd` at the answer",
-                "difference": "forward differences of the model at the answer (the "
+                "difference": "central differences of the model at the answer, a standard error "
+                              "of each constant wide (the "
                               "Broyden-updated Jacobian's errors: `stderr_broyden` in "
                               "result.json)",
                 "broyden": "the Broyden-updated Jacobian the fit ended with (approximate: "

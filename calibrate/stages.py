@@ -36,7 +36,7 @@ from jaxpen.soil import AbstractSoil, SandParams
 
 from .console import trial_events
 from .data import TestSet
-from .fit import MAX_STEP, FitResult, fit
+from .fit import CONVERGED_CHI2, MAX_STEP, FitResult, fit
 from .state import StateMismatch, _write_json_atomic
 from .model import Model, richardson_weight
 
@@ -80,7 +80,7 @@ class Stage:
     max_iter: int = 20
     jacobian: str = "exact"
     jacobian_model: Model | None = None
-    #: the standard errors from forward differences of the model at the answer, not from the
+    #: the standard errors from central differences of the model at the answer, not from the
     #: updated Jacobian (``calibrate.fit(jacobian_at_answer=True)``; the last MPM stage's)
     jacobian_at_answer: bool = False
     #: an extrapolated stage only: a resolution finer than its fine one, run once at the
@@ -91,6 +91,9 @@ class Stage:
     #: a rejected step re-measures the Jacobian by forward differences of the stage's model
     #: (``calibrate.fit(refresh_jacobian=True)``; :func:`mpm_chain`'s Broyden stages)
     refresh_jacobian: bool = False
+    #: ``calibrate.fit(chi2_tol=...)``: stop once a step gains less than this in χ² (``None``:
+    #: the tolerances alone; :func:`mpm_chain`'s stages: ``calibrate.fit.CONVERGED_CHI2``)
+    chi2_tol: float | None = None
 
     @property
     def name(self) -> str:
@@ -270,7 +273,7 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
                                   else None),
                   jacobian_at_answer=k == last and kind != "exact",
                   check_model=check if k == last else None,
-                  refresh_jacobian=kind != "exact")
+                  refresh_jacobian=kind != "exact", chi2_tol=CONVERGED_CHI2)
             for k, (m, n_it, kind) in enumerate(zip(models, budget, kinds))]
 
 
@@ -610,7 +613,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                      difference_model=(stage.jacobian_model if stage.jacobian == "difference"
                                        else None),
                      jacobian_at_answer=stage.jacobian_at_answer,
-                     refresh_jacobian=stage.refresh_jacobian, **fit_kwargs)
+                     refresh_jacobian=stage.refresh_jacobian,
+                     **{"chi2_tol": stage.chi2_tol, **fit_kwargs})
         summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
         final = result
@@ -625,7 +629,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                     max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
                     progress=False, jacobian=stages[-1].jacobian,
                     jacobian_at_answer=stages[-1].jacobian_at_answer,
-                    refresh_jacobian=stages[-1].refresh_jacobian, **fit_kwargs)
+                    refresh_jacobian=stages[-1].refresh_jacobian,
+                    **{"chi2_tol": stages[-1].chi2_tol, **fit_kwargs})
     for key, model in (("coarse_residuals", getattr(stages[-1].model, "coarse", None)),
                        ("check_residuals", stages[-1].check_model)):
         if key in summaries[-1] or model is None:

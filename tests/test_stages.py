@@ -696,6 +696,39 @@ def test_the_uncertainties_come_from_a_jacobian_at_the_answer():
     assert [s.jacobian_at_answer for s in mpm_chain((4, 7))] == [False, True]
 
 
+def test_difference_steps_are_a_standard_error_long_within_their_bounds():
+    from calibrate.fit import DIFFERENCE_STEP, error_steps
+    # normalised residuals: column j of J is 1 / sigma_j for uncorrelated constants
+    J = np.vstack([np.diag([1 / 0.05, 1 / 0.2, 1 / 1e-4]), np.zeros((2, 3))])
+    np.testing.assert_allclose(error_steps(J), [0.05, 0.2, DIFFERENCE_STEP])
+    J[:, 1] = 0.0  # an undetermined constant: the step is capped, not infinite
+    assert error_steps(J)[1] == 1.0
+    # a correlated pair: the marginal errors, sqrt(diag((JᵀJ)⁻¹)), not 1 / |column|
+    J = np.array([[1.0, 1.0], [1.0, 1.001], [0.0, 0.0]]) / 0.01
+    expected = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    np.testing.assert_allclose(error_steps(J), np.minimum(expected, 1.0))
+
+
+def test_a_fit_with_chi2_tol_stops_within_its_errors_of_the_optimum():
+    """``chi2_tol`` ends a fit once a step and the Gauss-Newton step after it gain less than
+    that in chi^2: fewer iterations than the round-off tolerances, the constants well within a
+    standard error of the tight optimum; ``mpm_chain`` sets it on its stages."""
+    tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
+    kw = dict(free=("n", "A", "alpha"), start={"n": 1.4, "A": 420.0, "alpha": 0.5},
+              max_iter=60, progress=False)
+    tight = calibrate.fit(tests, "analytic", ftol=1e-14, xtol=1e-14, gtol=1e-14, **kw)
+    loose = calibrate.fit(tests, "analytic", chi2_tol=0.1, ftol=1e-14, xtol=1e-14,
+                          gtol=1e-14, **kw)
+    assert loose.converged and "within its errors" in loose.message
+    assert loose.iterations < tight.iterations
+    assert 2 * (loose.loss - tight.loss) < 0.1
+    for n in kw["free"]:
+        assert abs(loose.params[n] - tight.params[n]) < 0.35 * tight.stderr_stated[n]
+    from calibrate.fit import CONVERGED_CHI2
+    from calibrate.stages import mpm_chain
+    assert {s.chi2_tol for s in mpm_chain((4, 7), target=math.inf)} == {CONVERGED_CHI2}
+
+
 def test_a_blind_prediction_fits_without_the_held_out_rows_and_propagates_the_covariance(
         tmp_path):
     """The held-out row is predicted by the last model at the answer of a fit that never saw it,
