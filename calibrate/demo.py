@@ -207,7 +207,7 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
         print(f"  figure: {os.path.join(a.out, 'loss_profile.png')}")
     if more is not None:
         more, tries = more
-    if more is not None and all(more.params[n] == final.params[n] for n in MPM_FREE):
+    if more is not None and not _accepted(more):
         print(f"\nOne step more: none accepted in {tries} iterations (the loss rose at every "
               "trial point), so the answer and its errors are those above")
     elif more is not None:
@@ -230,6 +230,12 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     return 0
 
 
+def _accepted(result) -> bool:
+    """Whether a fit took a step: its history, not its constants, which the round trip through
+    the fitting space moves in the last digits even where every step was rejected."""
+    return any(h.get("accepted") for h in result.history)
+
+
 def _one_more_iteration(used, model, final, base, a):
     """The stability check of the uncertainties: one more accepted step of the working model
     from the answer and its Jacobian, with its errors from differences at the new answer.  A
@@ -244,7 +250,7 @@ def _one_more_iteration(used, model, final, base, a):
     resume = a.resume and os.path.exists(os.path.join(folder, "fit_state.json"))
     for tries in range(1, ONE_MORE_TRIES + 1):
         more = calibrate.fit(used, model, max_iter=tries, resume=resume or tries > 1, **kw)
-        if any(more.params[n] != final.params[n] for n in MPM_FREE) or more.converged:
+        if _accepted(more) or more.converged:
             break
     # the errors at where it ended (no iteration more: the state is at its budget)
     return calibrate.fit(used, model, max_iter=tries, resume=True, jacobian_at_answer=True,

@@ -291,3 +291,13 @@ def test_a_rejected_step_re_measures_a_misleading_secant_jacobian():
     assert refreshed.params["n"] == pytest.approx(exact.params["n"], abs=1e-3)
     assert any(h.get("refreshed") for h in refreshed.history)
     assert not any(h.get("refreshed") for h in plain.history)
+
+
+def test_the_demo_counts_a_step_as_taken_by_its_history_not_by_the_constants():
+    # a rejected step leaves the constants where they were up to the round trip through u,
+    # which can move their last digits: only an accepted step in the history counts
+    from types import SimpleNamespace
+    from calibrate.demo import _accepted
+    assert not _accepted(SimpleNamespace(history=[{"accepted": False}, {"accepted": False}]))
+    assert _accepted(SimpleNamespace(history=[{"accepted": False}, {"accepted": True}]))
+    assert not _accepted(SimpleNamespace(history=[]))
