@@ -113,7 +113,8 @@ def _options(args):
             "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
             "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell,
             "viscosity_linear": linear, "viscosity_quadratic": quadratic,
-            "volumetric": args.volumetric}
+            "volumetric": args.volumetric,
+            **({} if args.container is None else {"container_radius": args.container * R})}
 
 
 def _run(cfg, velocity, friction=0.0):
@@ -481,6 +482,9 @@ def main():
     ap.add_argument("--volumetric", default=default.volumetric,
                     choices=jaxpen.config.DENSITY_RATES,
                     help="the density rate: the cell's mean dilatation or the particle's own")
+    ap.add_argument("--container", type=float, metavar="RADII",
+                    help="the container's radius in nose radii for the flat, hemisphere and "
+                         "cone runs (default SimConfig's, 4); the piston fills its own")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
