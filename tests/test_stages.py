@@ -713,16 +713,15 @@ def test_a_fit_with_chi2_tol_stops_within_its_errors_of_the_optimum():
     """``chi2_tol`` ends a fit once a step and the Gauss-Newton step after it gain less than
     that in chi^2: fewer iterations than the round-off tolerances, the constants well within a
     standard error of the tight optimum; ``mpm_chain`` sets it on its stages."""
-    tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
-    kw = dict(free=("n", "A", "alpha"), start={"n": 1.4, "A": 420.0, "alpha": 0.5},
-              max_iter=60, progress=False)
-    tight = calibrate.fit(tests, "analytic", ftol=1e-14, xtol=1e-14, gtol=1e-14, **kw)
-    loose = calibrate.fit(tests, "analytic", chi2_tol=0.1, ftol=1e-14, xtol=1e-14,
-                          gtol=1e-14, **kw)
+    tests = _data()
+    kw = dict(free=("A", "alpha"), start={"A": 420.0, "alpha": 0.5}, max_iter=60,
+              progress=False, ftol=1e-14, xtol=1e-14, gtol=1e-14)
+    tight = calibrate.fit(tests, Discretised(8), **kw)
+    loose = calibrate.fit(tests, Discretised(8), chi2_tol=0.1, **kw)
     assert loose.converged and "within its errors" in loose.message
     assert loose.iterations < tight.iterations
     assert 2 * (loose.loss - tight.loss) < 0.1
-    for n in kw["free"]:
+    for n in kw["free"]:  # (measured: 0.07 standard errors; sqrt(0.1) would be 0.32)
         assert abs(loose.params[n] - tight.params[n]) < 0.35 * tight.stderr_stated[n]
     from calibrate.fit import CONVERGED_CHI2
     from calibrate.stages import mpm_chain
