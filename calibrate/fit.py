@@ -458,10 +458,9 @@ def _scaled_jacobian(J, tests, r, r_other):
     return J * np.where(ok, ratio, 1.0)[:, None]
 
 
-def _gauss_newton_gain(J, r) -> float:
-    """The loss decrease an undamped Gauss–Newton step would predict from residuals ``r`` and
-    their Jacobian ``J``: ``½ gᵀ (JᵀJ)⁺ g`` with ``g = Jᵀ r``."""
-    g = J.T @ r
+def _gauss_newton_gain(J, g) -> float:
+    """The loss decrease an undamped Gauss–Newton step would predict from the Jacobian ``J``
+    of the residuals and the loss's gradient ``g = Jᵀ r``: ``½ gᵀ (JᵀJ)⁺ g``."""
     return 0.5 * float(g @ np.linalg.pinv(J.T @ J) @ g)
 
 
@@ -597,7 +596,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
                 elif np.max(np.abs(g_new)) < gtol:
                     state["converged"], state["message"] = True, "gradient below gtol"
                 elif (chi2_tol is not None and 2.0 * decrease < chi2_tol
-                      and 2.0 * _gauss_newton_gain(J, r) < chi2_tol):
+                      and 2.0 * _gauss_newton_gain(J, g_new) < chi2_tol):
                     state["converged"] = True
                     state["message"] = (f"converged within its errors: the last step and a "
                                         f"Gauss-Newton one lower chi^2 by less than {chi2_tol:g}")

@@ -277,6 +277,15 @@ def mpm_chain(resolutions: Sequence[int] = MPM_RESOLUTIONS, *, target: float | N
             for k, (m, n_it, kind) in enumerate(zip(models, budget, kinds))]
 
 
+def _stage_options(stage: Stage, fit_kwargs: dict) -> dict:
+    """The :func:`calibrate.fit` options a stage sets (``fit_kwargs`` may override its
+    ``chi2_tol``): one place for both the stage's fit and its summary on resume."""
+    return dict(max_iter=stage.max_iter, jacobian=stage.jacobian,
+                jacobian_at_answer=stage.jacobian_at_answer,
+                refresh_jacobian=stage.refresh_jacobian,
+                **{"chi2_tol": stage.chi2_tol, **fit_kwargs})
+
+
 def _fingerprint(tests, stages, free, base):
     return {"data": tests.fingerprint(), "stages": [s.model.describe() for s in stages],
             "max_iter": [s.max_iter for s in stages], "free": list(free),
@@ -606,15 +615,12 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
                       and previous is summaries[-1] and previous.get("params") == current
                       else None)
         result = fit(tests, stage.model, free=free, start=current or None, base=base,
-                     max_iter=stage.max_iter, state_dir=sub, resume=resume_here,
-                     progress=progress, jacobian=stage.jacobian,
+                     state_dir=sub, resume=resume_here, progress=progress,
                      initial_jacobian=previous_J if stage.jacobian == "broyden" else None,
                      initial_jacobian_residuals=previous_r,
                      difference_model=(stage.jacobian_model if stage.jacobian == "difference"
                                        else None),
-                     jacobian_at_answer=stage.jacobian_at_answer,
-                     refresh_jacobian=stage.refresh_jacobian,
-                     **{"chi2_tol": stage.chi2_tol, **fit_kwargs})
+                     **_stage_options(stage, fit_kwargs))
         summaries.append(_summary(stage, result, tests.select(stage.model.supported(tests))))
         current = _inside_bounds(result.params, free, base, fit_kwargs.get("bounds"), progress)
         final = result
@@ -626,11 +632,8 @@ def fit_stages(tests: TestSet, stages: Sequence[Stage], free: Sequence[str] | No
         sub = os.path.join(state_dir, f"stage{k + 1}-{stages[-1].name}")
         prev = summaries[-2]["params"] if len(summaries) > 1 else start
         final = fit(tests, stages[-1].model, free=free, start=prev, base=base,
-                    max_iter=stages[-1].max_iter, state_dir=sub, resume=True,
-                    progress=False, jacobian=stages[-1].jacobian,
-                    jacobian_at_answer=stages[-1].jacobian_at_answer,
-                    refresh_jacobian=stages[-1].refresh_jacobian,
-                    **{"chi2_tol": stages[-1].chi2_tol, **fit_kwargs})
+                    state_dir=sub, resume=True, progress=False,
+                    **_stage_options(stages[-1], fit_kwargs))
     for key, model in (("coarse_residuals", getattr(stages[-1].model, "coarse", None)),
                        ("check_residuals", stages[-1].check_model)):
         if key in summaries[-1] or model is None:
