@@ -1,6 +1,7 @@
 # Two commands matter: `make demo` and `make test`. Both create .venv on first use (Python 3.11+)
 # and install the package with the pinned versions of constraints.txt.
-# `make demo` keeps its compiled programs in .cache/jax (JAXPEN_CACHE_DIR= make demo: without).
+# `make demo` keeps its compiled programs in .cache/jax and its solver runs in .cache/runs
+# (JAXPEN_CACHE_DIR= JAXPEN_RUN_STORE= make demo: without).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -27,7 +28,8 @@ notebooks: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/solver_benchmark.py
 
-# Also the demo's compilation cache in its default folder (a JAXPEN_CACHE_DIR of your own stays).
+# Also the demo's compilation cache and run store in their default folders (a JAXPEN_CACHE_DIR
+# or JAXPEN_RUN_STORE of your own stays).
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .cache/jax
+	rm -rf $(VENV) build *.egg-info .pytest_cache .cache/jax .cache/runs
 	rmdir .cache 2>/dev/null || true

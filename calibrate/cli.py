@@ -38,7 +38,10 @@ and minutes on a 2-core CPU (compilation excluded), and refuses a fit estimated 
 Run as the command, it keeps the compiled programs in JAX's persistent compilation cache
 (:func:`calibrate.compilation.enable_cache`: ``$JAXPEN_CACHE_DIR``, else ``.cache/jax`` in the
 working directory; off with ``--no-cache`` or ``JAXPEN_CACHE_DIR=``), so that a repeated fit
-loads its MPM programs instead of compiling them, and prints its count of compilations before
+loads its MPM programs instead of compiling them, and the solver's results in the run store
+(:mod:`calibrate.runstore`: ``$JAXPEN_RUN_STORE``, else ``.cache/runs``; off with ``--no-cache``
+or ``JAXPEN_RUN_STORE=``), so that a run it has made at the same constants is read back, not
+made again (a resumed or repeated fit).  It prints its count of compilations and of runs before
 the table.
 
 Bad input (unreadable file, bad rows, unknown or repeated constants, an option given twice,
@@ -153,9 +156,10 @@ def _parser():
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--no-cache", action="store_true",
-                   help="compile every program afresh, without JAX's persistent compilation "
-                        "cache (default: in $JAXPEN_CACHE_DIR, else .cache/jax; "
-                        "JAXPEN_CACHE_DIR= also turns it off)")
+                   help="compile every program and make every run afresh, without JAX's "
+                        "persistent compilation cache (default: in $JAXPEN_CACHE_DIR, else "
+                        ".cache/jax; JAXPEN_CACHE_DIR= also turns it off) or the run store "
+                        "(default: in $JAXPEN_RUN_STORE, else .cache/runs)")
     g = p.add_argument_group("metadata for a two-column (velocity, value) file")
     g.add_argument("--nose", choices=tuple(NOSES))
     g.add_argument("--half-angle", type=num(*validation.HALF_ANGLE_RANGE, unit="deg",
@@ -411,15 +415,20 @@ def _mpm_cost(stages, tests, free, force, soil, time_budget):
 
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input).  As the command (``argv``
-    ``None``) it turns on the persistent compilation cache unless ``--no-cache``; from Python
-    with a list, as the tests call it, it leaves JAX's configuration as it is."""
+    ``None``) it turns on the persistent compilation cache and the run store unless
+    ``--no-cache``; from Python with a list, as the tests call it, it leaves JAX's
+    configuration and the store as they are."""
     args = parse_args(argv)
     import jax
     jax.config.update("jax_enable_x64", True)  # calibration runs in float64: the gradient checks and LM steps need it
 
     from .compilation import CompilationCounter, enable_cache
 
+    from .runstore import enable_store
+
     cache = enable_cache() if argv is None and not args.no_cache else None
+    if argv is None and not args.no_cache:
+        enable_store()
     with CompilationCounter(cache) as compilations:
         return _fit(args, compilations)
 
@@ -435,6 +444,7 @@ def _fit(args, compilations) -> int:
     from .state import StateMismatch
     from .model import MODELS, make_model
     from .console import brief, report_line
+    from .runstore import active_store
     from .report import discretisation_notes, summary_table, write_report
 
     problems = _option_problems(args)
@@ -530,6 +540,8 @@ def _fit(args, compilations) -> int:
     for d in result.undetermined:
         print(f"not determined by these data: {d['direction']}")
     print(compilations.counts().line())
+    if active_store() is not None:
+        print(active_store().line())
     for problem in result.params_soil.problems():
         print(f"jaxpen-calibrate: warning: the fitted constants are not a usable soil: {problem}",
               file=sys.stderr)

@@ -48,8 +48,14 @@ def cache_directory(directory: str | None = None) -> str | None:
     """The cache's folder, absolute: ``directory``, else ``$JAXPEN_CACHE_DIR``, else
     ``.cache/jax`` under the working directory; ``None`` when ``$JAXPEN_CACHE_DIR`` is set but
     empty (the cache off)."""
+    return setting_folder(directory, CACHE_ENV, DEFAULT_CACHE_DIR)
+
+
+def setting_folder(directory: str | None, env: str, default: str) -> str | None:
+    """A folder setting, absolute: ``directory``, else ``$env``, else ``default``; ``None`` when
+    ``$env`` is set but empty (the feature off)."""
     if directory is None:
-        directory = os.environ.get(CACHE_ENV, DEFAULT_CACHE_DIR)
+        directory = os.environ.get(env, default)
     return os.path.abspath(os.path.expanduser(directory)) if directory else None
 
 

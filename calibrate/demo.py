@@ -41,7 +41,9 @@ the report is (``out/demo_calibration``); ``--resume`` continues an interrupted 
 docs/calibration.md, benchmarks/README.md.
 
 As a command it keeps its compiled programs in JAX's persistent cache (``.cache/jax``, or
-``$JAXPEN_CACHE_DIR``; ``--no-cache``) and prints its count of compilations.
+``$JAXPEN_CACHE_DIR``) and the solver's results in the run store (``.cache/runs``, or
+``$JAXPEN_RUN_STORE``; :mod:`calibrate.runstore`), both off with ``--no-cache``, and prints its
+count of compilations and of runs.  A second demo then reads the runs the first made.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from calibrate import runstore  # noqa: E402
 from calibrate.compilation import CompilationCounter, enable_cache  # noqa: E402
 from calibrate.console import brief, report_line  # noqa: E402
 from calibrate.fit import CONVERGED_CHI2  # noqa: E402
@@ -188,6 +191,8 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
           + (f"; --profile / --one-more took {extras:.0f} s more)" if a.profile or a.one_more
              else ")"))
     print(compilations.counts().line())
+    if runstore.active_store() is not None:
+        print(runstore.active_store().line())
     # the table a user came for, last, then where the report is
     inside = [n for n in MPM_FREE if staged.combined.get(n)
               and abs(final.params[n] - true[n]) <= staged.combined[n]]
@@ -259,8 +264,8 @@ def _one_more_iteration(used, model, final, base, a):
 
 def main(argv=None) -> int:
     """Run the demo; returns the exit status.  As the command (``argv`` ``None``) it turns on
-    the persistent compilation cache unless ``--no-cache``; from Python with a list it leaves
-    JAX's configuration as it is."""
+    the persistent compilation cache and the run store unless ``--no-cache``; from Python with
+    a list it leaves JAX's configuration and the store as they are."""
     p = argparse.ArgumentParser(description="twin-experiment calibration demo")
     p.add_argument("--model", default=os.environ.get("JAXPEN_DEMO_MODEL", "mpm"),
                    choices=("mpm", "analytic", "piston"))
@@ -310,11 +315,14 @@ def main(argv=None) -> int:
                         f"{ONE_MORE_TRIES} iterations) and report how much the standard errors "
                         "change (the stability of the uncertainties)")
     p.add_argument("--no-cache", action="store_true",
-                   help="compile every program afresh, without JAX's persistent compilation "
-                        "cache (default: in $JAXPEN_CACHE_DIR, else .cache/jax; "
-                        "JAXPEN_CACHE_DIR= also turns it off)")
+                   help="compile every program and make every run afresh, without JAX's "
+                        "persistent compilation cache (default: in $JAXPEN_CACHE_DIR, else "
+                        ".cache/jax; JAXPEN_CACHE_DIR= also turns it off) or the run store "
+                        "(default: in $JAXPEN_RUN_STORE, else .cache/runs)")
     a = p.parse_args(argv)
     cache = enable_cache() if argv is None and not a.no_cache else None
+    if argv is None and not a.no_cache:
+        runstore.enable_store()
     with CompilationCounter(cache) as compilations:
         if a.model == "mpm":
             a.resolutions = tuple(int(c) for c in a.resolutions.split(","))

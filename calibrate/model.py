@@ -34,6 +34,7 @@ from jaxpen import analytic
 from jaxpen.soil import SandParams
 from jaxpen.soil import AbstractSoil
 
+from . import runstore
 from ._parallel import ParallelPrediction, join
 from .data import Measurement, TestSet
 
@@ -512,7 +513,8 @@ class MPMModel(Model):
                 bad = jnp.any(results.unstable, axis=-1)
                 return jnp.where(bad[:, None], jnp.nan, values)
 
-            _PROGRAMS[cache_key] = jax.jit(run)
+            # the store (off unless a command turns it on) reads a result it has kept
+            _PROGRAMS[cache_key] = runstore.stored(jax.jit(run), repr(cache_key))
         return _PROGRAMS[cache_key]
 
 
