@@ -66,6 +66,30 @@ def test_graded_stencil_is_a_partition_of_unity_with_centred_offsets():
                                atol=1e-6 / h)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_compiled_stencil_at_cell_centres_keeps_its_nodes_and_weights_together(dtype):
+    """Particles at and within a few ulps of a cell's centre (where the middle one of 3 × 3 per
+    cell starts, and two stencils give the same weights): the compiled stencil reproduces the
+    particle's own position from its node indices and weights (Σ w x_node = x), so its mass and
+    momentum land on the nodes the weights belong to (XLA had rounded ``x - 1/2`` differently
+    for the index and the weights, a cell apart)."""
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=3, container_radius=3 * R,
+                           soil_depth=0.02, headroom=0.004, duration=6e-6, dtype=dtype)
+    lay = layout(cfg)
+    h = np.asarray(lay.h, dtype)
+    centres = (np.arange(1, 8) + 0.5).astype(dtype) * h
+    steps = [np.nextafter(centres, sign * np.inf, dtype=dtype) for sign in (-1, 1)]
+    r = np.concatenate([centres, *steps]).astype(dtype)
+    x = jnp.asarray(np.stack([r, np.full_like(r, lay.z_lo + 5.5 * lay.h)], -1))
+    st = jax.jit(lambda p: stencil(p, lay))(x)
+    n_z = lay.n_z + 1  # rows of the base array per r index (transfers' layout)
+    br = np.asarray(st["base"]) // n_z - 1  # the r index of the first node
+    node_r = (br[:, None] + np.arange(3)) * float(lay.h)
+    tol = 1e-5 if dtype == "float32" else 1e-12
+    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * float(h))
+    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]), 1), 1.0, atol=tol)
+
+
 def test_graded_grid_runs_as_the_uniform_one_and_differentiates():
     """Where the body and the early flow meet only uniform cells (2R of them), the graded run
     gives the uniform run's force within 1 %; the mass on the grid is the particles' (the

@@ -9,9 +9,27 @@ from jaxtyping import Array, Float
 from ..config import Layout
 
 
-def _weights(x):
-    """Weights and d/dx (per unit spacing) of the 3 nodes from ``floor(x - 1/2)``."""
-    base = jnp.floor(x - 0.5)
+#: a particle this many units in the last place of the grid's largest coordinate below a
+#: cell's centre takes the stencil of one at the centre (see :func:`_weights`)
+TIE_ULPS = 16.0
+
+
+def _weights(x, extent: float):
+    """Weights and d/dx (per unit spacing) of the 3 nodes from ``floor(x - 1/2)``; ``x`` lies
+    within ``[-1, extent]`` cells.
+
+    At a cell's centre (``x - 1/2`` a whole number) two stencils give the same weights, and
+    the middle particle of 3 × 3 per cell starts there.  XLA may compute ``x - 1/2`` once for
+    the node index and again for the weights, rounded differently (``x / h`` becomes a product
+    with ``1 / h``, contracted into a fused multiply-add in one place and not in the other), and
+    a particle within an ulp of the centre then took its weights from one stencil and its nodes
+    from the other: its mass, momentum and force went a cell off (float32 on a CPU with FMA).
+    So the tie is broken upward by :data:`TIE_ULPS` ulps of ``extent``, more than any such
+    rounding: every use picks the same stencil, and the weights, polynomials continuous across
+    the centre, change by O(ulp²).  (A constant, so that the step costs no more operations.)
+    """
+    tie = TIE_ULPS * float(np.finfo(x.dtype).eps) * max(float(extent), 1.0)
+    base = jnp.floor(x - (0.5 - tie))
     f = x - base
     w = jnp.stack([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2], axis=-1)
     dw = jnp.stack([f - 1.5, -2.0 * (f - 1.0), f - 0.5], axis=-1)
@@ -36,12 +54,12 @@ def stencil(x: Float[Array, "N 2"], lay: Layout):
     h = lay.h
     k = jnp.arange(3, dtype=x.dtype)
     if lay.radial is None:
-        br, wr, dwr = _weights(x[:, 0] / h)
+        br, wr, dwr = _weights(x[:, 0] / h, lay.n_r + 2)
         dwr, dxr = dwr / h, (br[:, None] + k) * h - x[:, :1]
         graded = {}
     else:  # B-splines of the logical coordinate; d/dr = d/dxi over the local spacing
         xi = lay.radial.logical(x[:, 0])
-        br, wr, dwr = _weights(xi)
+        br, wr, dwr = _weights(xi, lay.n_r + 2)
         spacing = lay.radial.spacing(xi)
         dwr = dwr / spacing[:, None]
         # node radii from a table of the rows i = -1 .. n_r + 1 (a gather, not three maps)
@@ -51,7 +69,7 @@ def stencil(x: Float[Array, "N 2"], lay: Layout):
         # the radial inertia about it (uniform: h²/4)
         dxr = dxr - jnp.sum(wr * dxr, axis=1, keepdims=True)
         graded = dict(xi=xi, spacing=spacing, inertia_r=jnp.sum(wr * dxr**2, axis=1))
-    bz, wz, dwz = _weights((x[:, 1] - lay.z_lo) / h)
+    bz, wz, dwz = _weights((x[:, 1] - lay.z_lo) / h, lay.n_z + 2)
     base = (br.astype(jnp.int32) + 1) * (lay.n_z + 1) + (bz.astype(jnp.int32) + 1)
     return dict(base=base, wr=wr, wz=wz, dwr=dwr, dwz=dwz / h, dxr=dxr,
                 dxz=(lay.z_lo + (bz[:, None] + k) * h) - x[:, 1:], **graded)
