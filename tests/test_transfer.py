@@ -269,7 +269,8 @@ def test_body_cut_weights_sum_to_one_and_keep_momentum():
     from jaxpen.mpm.step import _cut_at_body
     rng = np.random.default_rng(0)
     f = rng.uniform(0.5, 1.5, size=(50, 2))  # position within the base cell, in cells
-    (_, wr, dwr), (_, wz, dwz) = _weights(jnp.asarray(f[:, 0])), _weights(jnp.asarray(f[:, 1]))
+    # (the base cell at index 0 of a grid 2 cells across)
+    (_, wr, dwr), (_, wz, dwz) = (_weights(jnp.asarray(f[:, k]), 2) for k in (0, 1))
     w, dNr, dNz = (a[:, :, None] * b[:, None, :] for a, b in ((wr, wz), (dwr, wz), (wr, dwz)))
     keep = jnp.asarray(rng.uniform(0.0, 1.0, size=(50, 3, 3)) * (rng.uniform(size=(50, 3, 3)) > 0.3))
     w2, dr2, dz2 = _cut_at_body(w, dNr, dNz, keep)
