@@ -28,6 +28,19 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
 ``--workers``: one prediction of every row by the demo's working model (4 and 7 cells/R, float32)
 with each number of runs side by side (``JAXPEN_WORKERS``), the counts alternated ``--repeats``
 times after one compiling call, so that each ratio is measured under the same load.
+
+``--compile-cost N1,N2``: what the demo's programs (APIC on the uniform grid, float32, one per
+nose and velocity) cost to compile against a run of each, one program after the other in one
+thread.  XLA reads ``XLA_FLAGS`` once, at its start, so compare settings in separate processes,
+one after the other on an otherwise idle machine::
+
+    .venv/bin/python benchmarks/calibration_cost.py --compile-cost 4,7 \
+        --data calibrate/data/continuum_twin.csv
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false .venv/bin/python \
+        benchmarks/calibration_cost.py --compile-cost 4,7 --data calibrate/data/continuum_twin.csv
+
+A program worth compiling with more care is one that runs many times: the demo runs each of
+its 4 and 7 cells/R programs about 30 times, each 10 cells/R one once.
 """
 
 from __future__ import annotations
@@ -101,8 +114,13 @@ def main():
     ap.add_argument("--workers", metavar="N1,N2",
                     help="only the cost of one prediction by the demo's working model with each "
                          "number of runs side by side")
+    ap.add_argument("--compile-cost", metavar="N1,N2",
+                    help="only the compilation of the demo's programs against a run of each, "
+                         "at these cells per radius")
     a = ap.parse_args()
     tests = calibrate.load_tests(a.data)
+    if a.compile_cost:
+        return compile_cost(tests, [int(c) for c in a.compile_cost.split(",")])
     if a.workers:
         return workers_timing(tests, [int(c) for c in a.workers.split(",")], max(a.repeats, 3))
     if a.truth_chi2:
@@ -173,6 +191,22 @@ def truth_chi2(tests, pair, overrides=None, target=16.0):
               + ", ".join(f"{k} {v:.1f}" for k, v in by_nose.items())
               + f"; largest |r| {np.max(np.abs(r)):.1f}, "
               f"{tests.rows[int(np.argmax(np.abs(r)))].label()})", flush=True)
+
+
+def compile_cost(tests, resolutions):
+    """The first call of each of the demo's programs (compilation and a run) against a second
+    (the run alone), one after the other, at each resolution."""
+    params = jaxpen.SandParams()
+    print(f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    for res in resolutions:
+        model = calibrate.MPMModel(resolution=res, dtype="float32")
+        programs = model.predictor(tests, model.static_key(tests, params)).programs
+        firsts, runs = zip(*((first, run) for first, run, _ in
+                             (_time(lambda p=p: p(params)) for p in programs)))
+        compiles = [first - run for first, run in zip(firsts, runs)]
+        print(f"{res} cells/R, {len(programs)} programs: compiling {sum(compiles):.1f} s "
+              f"({min(compiles):.1f}-{max(compiles):.1f} each), a run of each "
+              f"{sum(runs):.1f} s ({min(runs):.2f}-{max(runs):.2f} each)", flush=True)
 
 
 def workers_timing(tests, counts, repeats):

@@ -51,6 +51,13 @@ def cache_directory(directory: str | None = None) -> str | None:
     return setting_folder(directory, CACHE_ENV, DEFAULT_CACHE_DIR)
 
 
+def shown_folder(path: str) -> str:
+    """``path`` as a command prints it: relative to the working directory where it lies
+    below it, else absolute."""
+    where = os.path.relpath(path)
+    return path if where.startswith(os.pardir) else where
+
+
 def setting_folder(directory: str | None, env: str, default: str) -> str | None:
     """A folder setting, absolute: ``directory``, else ``$env``, else ``default``; ``None`` when
     ``$env`` is set but empty (the feature off)."""
@@ -131,9 +138,7 @@ class CompilationCounts:
         if self.directory is None:
             return (f"compilations: {self.compilations} ({large}no persistent cache); "
                     f"{self.compile_s:.0f} s compiling{wall}")
-        where = os.path.relpath(self.directory)
-        if where.startswith(os.pardir):
-            where = self.directory
+        where = shown_folder(self.directory)
         line = (f"compilations: {self.compilations} ({large}{self.from_cache} from the cache in "
                 f"{where}, {max(self.saved_s, 0.0):.0f} s saved)")
         others = self.compilations - self.from_cache

@@ -37,7 +37,13 @@ import threading
 import warnings
 from typing import Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxpen._util import is_traced
+
+from .compilation import setting_folder, shown_folder
 
 __all__ = ["DEFAULT_STORE_DIR", "STORE_ENV", "RunStore", "active_store", "disable_store",
            "enable_store", "store_directory", "stored"]
@@ -55,7 +61,6 @@ def store_directory(directory: str | None = None) -> str | None:
     """The store's folder, absolute: ``directory``, else ``$JAXPEN_RUN_STORE``, else
     ``.cache/runs`` under the working directory; ``None`` when ``$JAXPEN_RUN_STORE`` is set but
     empty (the store off)."""
-    from .compilation import setting_folder
     return setting_folder(directory, STORE_ENV, DEFAULT_STORE_DIR)
 
 
@@ -110,10 +115,8 @@ class RunStore:
     def line(self) -> str:
         """One line for a command's output, e.g. ``solver runs: 40 run, 12 read from the store
         in .cache/runs``."""
-        where = os.path.relpath(self.directory)
-        if where.startswith(os.pardir):
-            where = self.directory
-        return f"solver runs: {self.written} run, {self.read} read from the store in {where}"
+        return (f"solver runs: {self.written} run, {self.read} read from the store in "
+                f"{shown_folder(self.directory)}")
 
 
 def enable_store(directory: str | None = None) -> str | None:
@@ -152,7 +155,6 @@ def _code_digest() -> str:
     """What computes a result: the packages' source, the versions, the flags, the processor."""
     global _CODE_DIGEST
     if _CODE_DIGEST is None:
-        import jax
         import jaxlib
 
         import calibrate
@@ -174,7 +176,6 @@ def _code_digest() -> str:
 
 
 def _key(identity: str, params) -> str:
-    import jax
     leaves, tree = jax.tree_util.tree_flatten(params)
     h = hashlib.sha256(_code_digest().encode())
     h.update(identity.encode())
@@ -200,7 +201,6 @@ def stored(program: Callable, identity: str) -> Callable:
                          "objects in its configuration a repr of their values")
 
     def run(params):
-        from jaxpen._util import is_traced
         store = _STORE
         if store is None or is_traced(params):
             return program(params)
@@ -209,7 +209,6 @@ def stored(program: Callable, identity: str) -> Callable:
         if value is None:
             value = np.asarray(program(params))
             store.put(key, value)
-        import jax.numpy as jnp
         return jnp.asarray(value)
 
     run.identity = identity
