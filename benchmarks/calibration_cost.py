@@ -29,9 +29,9 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
 with each number of runs side by side (``JAXPEN_WORKERS``), the counts alternated ``--repeats``
 times after one compiling call, so that each ratio is measured under the same load.
 
-``--compile-cost N1,N2``: what the demo's programs (APIC on the uniform grid, float32, one per
-nose and velocity) cost to compile against a run of each, one program after the other in one
-thread.  XLA reads ``XLA_FLAGS`` once, at its start, so compare settings in separate processes,
+``--compile-cost N1,N2``: what the demo's programs (APIC on the uniform grid, float32) cost to
+compile against a run of each, one program after the other in one thread, with one program per
+velocity and with one per nose (``MPMModel(program_per_nose=True)``, the default).  XLA reads ``XLA_FLAGS`` once, at its start, so compare settings in separate processes,
 one after the other on an otherwise idle machine::
 
     .venv/bin/python benchmarks/calibration_cost.py --compile-cost 4,7 \
@@ -139,7 +139,8 @@ def main():
         print(f"reference forward (flat, 276 m/s, 10 cells/R, 150 µs): {t_ref:.2f} s")
     ratio = (lambda t: f" = {t / t_ref:.1f} × reference") if t_ref else (lambda t: "")
     for res in (int(c) for c in a.resolutions.split(",")):
-        model = calibrate.MPMModel(resolution=res, batch_spread=a.batch_spread)
+        model = calibrate.MPMModel(resolution=res, batch_spread=a.batch_spread,
+                                   program_per_nose=a.batch_spread == 1.0)
         key = model.static_key(tests, params)
         print(f"\n{res} cells/R: time steps sized for waves at "
               + ", ".join(f"{c:.0f} m/s ({v:.0f} m/s test)" for v, c in key))
@@ -194,19 +195,24 @@ def truth_chi2(tests, pair, overrides=None, target=16.0):
 
 
 def compile_cost(tests, resolutions):
-    """The first call of each of the demo's programs (compilation and a run) against a second
-    (the run alone), one after the other, at each resolution."""
+    """The first evaluation of every row by the demo's model (compilations and runs) against
+    a second (the runs alone), one program after the other, at each resolution: with one
+    program per velocity, then with one per nose (the model's default), each in turn."""
     params = jaxpen.SandParams()
-    print(f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    print(f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, load average "
+          f"{os.getloadavg()[0]:.2f}")
     for res in resolutions:
-        model = calibrate.MPMModel(resolution=res, dtype="float32")
-        programs = model.predictor(tests, model.static_key(tests, params)).programs
-        firsts, runs = zip(*((first, run) for first, run, _ in
-                             (_time(lambda p=p: p(params)) for p in programs)))
-        compiles = [first - run for first, run in zip(firsts, runs)]
-        print(f"{res} cells/R, {len(programs)} programs: compiling {sum(compiles):.1f} s "
-              f"({min(compiles):.1f}-{max(compiles):.1f} each), a run of each "
-              f"{sum(runs):.1f} s ({min(runs):.2f}-{max(runs):.2f} each)", flush=True)
+        for shared in (False, True):
+            model = calibrate.MPMModel(resolution=res, dtype="float32", program_per_nose=shared)
+            key = model.static_key(tests, params)
+            programs = model.predictor(tests, key).programs
+            firsts, runs = zip(*((first, run) for first, run, _ in
+                                 (_time(lambda p=p: p(params)) for p in programs)))
+            n = len({cfg for cfg, _, _ in model.runs(tests, key)})  # a program per config
+            print(f"{res} cells/R, {'one program per nose    ' if shared else 'one per velocity'}"
+                  f": {n} programs; the first evaluation {sum(firsts):.1f} s (compiling "
+                  f"{sum(firsts) - sum(runs):.1f} s), a second {sum(runs):.1f} s "
+                  f"({min(runs):.2f}-{max(runs):.2f} a run)", flush=True)
 
 
 def workers_timing(tests, counts, repeats):

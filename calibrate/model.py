@@ -263,7 +263,9 @@ class MPMModel(Model):
     """Every test run with the MPM solver at constant velocity (the inverse experiment).
 
     A test runs only as long as it needs to travel ``nose.length + 2 diameters`` (the
-    quasi-steady window) plus 10 %, in soil as deep as that travel plus eight radii.  Its time
+    quasi-steady window) plus 10 %, in soil as deep as that travel plus eight radii; every
+    velocity of a nose runs in one compiled program that ends each run there
+    (``SimConfig.travel``), so a nose costs one compilation, not one per velocity.  Its time
     step is ``cfl`` of the CFL limit of the trial soil's fastest wave at its velocity, computed
     inside the run (``SimConfig(soil_time_step=True)``), so the predictions are continuous and
     differentiable in the constants; only the number of steps is static, sized for a ladder of
@@ -284,6 +286,11 @@ class MPMModel(Model):
         max_duration: longest simulated time per test, s (cost control).
         batch_spread: largest ratio of durations run as one vmapped batch (default 1: one run
             per velocity, the fastest on a CPU).
+        program_per_nose: one compiled program runs every velocity of a nose, each run as
+            long as its own test (``SimConfig.travel``), instead of one program per velocity
+            (``False``; and with ``batch_spread`` > 1, whose vmapped batches compute every
+            member for the longest one's time).  Velocities whose tests ``max_duration`` cuts
+            short get programs of their own.
         wave_speed_ratio: ratio between the rungs of the wave-speed ladder (> 1).
         cfl: the step as a fraction of the CFL limit, in (0, 1] (default 0.5).
         flat_edge_fillet: the flat edge's radius in grid cells, in [0, resolution) (0: sharp).
@@ -302,10 +309,16 @@ class MPMModel(Model):
     def __init__(self, resolution: int = 6, filter_width: float | None = None,
                  max_duration: float = 400e-6, batch_spread: float = 1.0,
                  wave_speed_ratio: float = 1.15, cfl: float = 0.5,
-                 flat_edge_fillet: float = 0.5, **config_overrides):
+                 flat_edge_fillet: float = 0.5, program_per_nose: bool = True,
+                 **config_overrides):
         from jaxpen import signals
         if not batch_spread >= 1.0:
             raise ValueError(f"batch_spread = {batch_spread!r} must be >= 1")
+        if program_per_nose and batch_spread > 1.0:
+            raise ValueError(f"batch_spread = {batch_spread!r} runs vmapped batches, each member "
+                             "for its batch's longest time, and program_per_nose runs each "
+                             "velocity on its own: give program_per_nose=False with it")
+        self.program_per_nose = bool(program_per_nose)
         if not wave_speed_ratio > 1.0:
             raise ValueError(f"wave_speed_ratio = {wave_speed_ratio!r} must be > 1")
         if not 0.0 < cfl <= 1.0:
@@ -327,7 +340,8 @@ class MPMModel(Model):
     def describe(self):
         return {"name": self.name, "resolution": self.resolution,
                 "filter_width_s": self.filter_width, "max_duration_s": self.max_duration,
-                "batch_spread": self.batch_spread, "wave_speed_ratio": self.wave_speed_ratio,
+                "batch_spread": self.batch_spread, "program_per_nose": self.program_per_nose,
+                "wave_speed_ratio": self.wave_speed_ratio,
                 "cfl": self.cfl, "time_step": "the trial soil's (soil_time_step)",
                 "flat_edge_fillet_cells": self.flat_edge_fillet, "transfer": "APIC()",
                 **COARSE_PARTICLES, **{k: repr(v) for k, v in self.config_overrides.items()}}
@@ -344,10 +358,14 @@ class MPMModel(Model):
             return rounded_flat_nose(radius, self.flat_edge_fillet * radius / self.resolution)
         return make_nose(nose_kind, radius, half_angle)
 
+    def travel(self, nose) -> float:
+        """The distance a test's body travels, m: the quasi-steady window's end (the nose's
+        length and two diameters) and 10 %."""
+        return (1.0 + self.margin) * (nose.length + 4.0 * nose.radius)
+
     def duration(self, nose, velocity: float) -> float:
         """Simulated time a test at ``velocity`` (m/s) needs, s."""
-        travel = (1.0 + self.margin) * (nose.length + 4.0 * nose.radius)
-        return min(travel / float(velocity), self.max_duration)
+        return min(self.travel(nose) / float(velocity), self.max_duration)
 
     def batches(self, nose, velocities) -> list[np.ndarray]:
         """The velocities (m/s) split into vmapped batches of similar duration, fastest
@@ -416,27 +434,35 @@ class MPMModel(Model):
             return key
         return max(dict(key)[float(v)] for v in velocities)
 
-    def config(self, nose_kind, half_angle, radius, velocities, wave_speed=None):
+    def config(self, nose_kind, half_angle, radius, velocities, wave_speed=None,
+               shared=False):
         """The static ``SimConfig`` for one nose and a batch of velocities (m/s); the time
-        step is sized for ``wave_speed`` (m/s; ``None``: the paper's sand)."""
+        step is sized for ``wave_speed`` (m/s; ``None``: the paper's sand).  ``shared``: the
+        one program of every velocity given, each run ending at its own test's end
+        (``SimConfig.travel``; none of them cut short by ``max_duration``)."""
         import jaxpen
         from jaxpen.config import cfl_time_step
         nose = self.nose(nose_kind, half_angle, radius)
         duration = self.duration(nose, float(np.min(velocities)))
         v_max = float(np.max(velocities))
         h = radius / self.resolution
+        travel = self.travel(nose) if shared else None
+        if shared and duration < travel / float(np.min(velocities)) * (1 - 1e-12):
+            raise ValueError(f"max_duration {self.max_duration:g} s cuts the test at "
+                             f"{float(np.min(velocities)):g} m/s short: it runs on its own")
+        reach = travel if shared else v_max * duration
         kw = dict(nose=nose, drive=jaxpen.ConstantVelocity(), cells_per_radius=self.resolution,
                   duration=duration, max_velocity=v_max, wave_speed=wave_speed, cfl=self.cfl,
-                  soil_time_step=wave_speed is not None,
-                  soil_depth=max(12.0 * radius, v_max * duration + 8 * radius + 4 * h),
+                  soil_time_step=wave_speed is not None, travel=travel,
+                  soil_depth=max(12.0 * radius, reach + 8 * radius + 4 * h),
                   container_radius=4.0 * radius,
                   # APIC on the uniform grid: with the default transfer the fit stalled (class
                   # docstring)
                   transfer=jaxpen.APIC(), **COARSE_PARTICLES)
         kw.update(self.config_overrides)
         config = jaxpen.SimConfig(**kw)
-        if "output_interval" in self.config_overrides or config.dt is not None:
-            return config
+        if "output_interval" in self.config_overrides or config.dt is not None or shared:
+            return config  # (a shared program samples each run as the rule below does)
         # The step at the limit itself: the output interval a whole number of steps, the one
         # closest to SimConfig's 1 µs (a record still sampled finer than the 2 µs filter).  With
         # the trial soil's step that number is the paper's sand's, on every level: the record's
@@ -462,7 +488,8 @@ class MPMModel(Model):
                                   key=list(OBSERVABLES).index))
             programs.append(self._program(cfg, tuple(float(v) for v in vs), needed))
             # cells (~ N^2) x steps (~ N x duration), for the order the runs start in
-            costs.append(len(vs) * self.resolution ** 3 * cfg.duration)
+            costs.append(len(vs) * self.resolution ** 3
+                         * self.duration(cfg.nose, float(np.min(vs))))
             slots += [(i, k, int(np.flatnonzero(vs == tests.rows[i].velocity)[0]),
                        needed.index(tests.rows[i].quantity)) for i in rows]
         row, program, member, column = (np.array(a) for a in zip(*slots))
@@ -484,7 +511,19 @@ class MPMModel(Model):
         out = []
         for (nose_kind, half_angle, radius), idx in _row_groups(tests).items():
             nose = self.nose(nose_kind, half_angle, radius)
-            for vs in self.batches(nose, [tests.rows[i].velocity for i in idx]):
+            velocities = [tests.rows[i].velocity for i in idx]
+            alone = velocities
+            if self.program_per_nose:  # one program; a run of each velocity, fastest first
+                full = np.array(sorted({float(v) for v in velocities
+                                        if self.travel(nose) / v <= self.max_duration},
+                                       reverse=True))
+                alone = [v for v in velocities if v not in full]
+                if full.size:
+                    cfg = self.config(nose_kind, half_angle, radius, full, shared=True,
+                                      wave_speed=self.batch_wave_speed(key, full))
+                    out += [(cfg, np.array([v]),
+                             [i for i in idx if tests.rows[i].velocity == v]) for v in full]
+            for vs in (self.batches(nose, alone) if alone else []):
                 cfg = self.config(nose_kind, half_angle, radius, vs,
                                   wave_speed=self.batch_wave_speed(key, vs))
                 out.append((cfg, vs, [i for i in idx if tests.rows[i].velocity in vs]))
@@ -504,6 +543,25 @@ class MPMModel(Model):
 
             def observables(result):
                 return jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
+
+            if config.travel is not None:  # the nose's program, at one of its velocities
+                shared_key = (config, None, needed, self.filter_width)
+                if shared_key not in _PROGRAMS:
+                    def shared(params, velocity):
+                        # the velocity checked below, not in the program: it then has no
+                        # host callback, and JAX's persistent cache can keep it
+                        result = jaxpen.simulate(config, params, velocity,
+                                                 run_time_checks=False)
+                        bad = jnp.any(result.unstable)
+                        return jnp.where(bad, jnp.nan, observables(result))[None]
+                    _PROGRAMS[shared_key] = jax.jit(shared)
+                program = _PROGRAMS[shared_key]
+                (v,) = velocities
+                config.validate(velocity=v)
+                at = jnp.asarray(v, config.dtype)
+                _PROGRAMS[cache_key] = runstore.stored(lambda params: program(params, at),
+                                                       repr(cache_key))
+                return _PROGRAMS[cache_key]
 
             def run(params):
                 # the velocities checked in simulate_sweep, not in the program: it then has no
@@ -526,7 +584,7 @@ COARSE_PARTICLES = {"particles_per_cell": 2, "volumetric": "cell", "viscosity_li
 
 #: the compiled batch programs of :meth:`MPMModel._program`, oldest first
 _PROGRAMS: dict = {}
-#: how many it keeps (the demo compiles 27: 9 runs at each of 4, 7 and 10 cells/R)
+#: how many it keeps (the demo's 27 runs at 4, 7 and 10 cells/R, on 9 programs, one per nose)
 _MAX_PROGRAMS = 128
 
 

@@ -78,6 +78,15 @@ class SimConfig(eqx.Module):
             the paper's sand's behind a piston shock at ``max_velocity``).
         soil_time_step: step at ``cfl`` of the run's own soil's limit (traced, so forces are
             differentiable through the step); ``wave_speed`` must then bound that soil's.
+        travel: ``None`` (default: every run lasts ``duration``) or a distance, m: each run
+            ends where a body at its impact velocity V has covered it, at ``travel / V``
+            (``Result.test_end``), and skips the output intervals after that (their samples
+            repeat the last one), so that one compiled program serves every velocity in
+            ``[travel / duration, max_velocity]`` at each run's own cost.  Each run then steps
+            at its own velocity's step ``cfl · h / (c(V) + V)`` (``c`` the run's soil's with
+            ``soil_time_step``, else ``wave_speed`` or the paper's sand's at V), and a sample
+            spans the whole number of steps closest to ``output_interval`` at the paper's
+            sand's step at V: the runs sample as a one-velocity configuration would.
         viscosity_linear, viscosity_quadratic: artificial bulk viscosity
             ``q = rho h (c1 c |tr D| + c2 h (tr D)²)`` on compression only (defaults 1 and 2:
             the linear term at 1 damps the shock's density overshoot, which the sand's stiff
@@ -111,6 +120,8 @@ class SimConfig(eqx.Module):
         static=True, default=None, converter=lambda x: None if x is None else _static_float(x))
     cfl: float = eqx.field(static=True, default=0.5, converter=_static_float)
     soil_time_step: bool = eqx.field(static=True, default=False)
+    travel: float | None = eqx.field(
+        static=True, default=None, converter=lambda x: None if x is None else _static_float(x))
     viscosity_linear: float = eqx.field(static=True, default=1.0, converter=_static_float)
     viscosity_quadratic: float = eqx.field(static=True, default=2.0, converter=_static_float)
     contact: AbstractContact = eqx.field(static=True, default=ParticlePenalty())
@@ -164,11 +175,49 @@ def limit_step(config: SimConfig, dt=None):
     grid's own time scale, which the step taken does not change.  With
     ``config.soil_time_step`` it is the trial soil's, ``dt / cfl`` of the run's traced step
     ``dt``; otherwise the static estimate of :func:`max_wave_speed`, whatever ``config.dt``."""
-    if config.soil_time_step:
+    if steps_per_run(config):
         if dt is None:
-            raise ValueError("limit_step of a soil_time_step run needs its traced step dt")
+            raise ValueError("limit_step of a run with its own step needs its traced step dt")
         return dt / config.cfl
     return cfl_time_step(config) / config.cfl
+
+
+def steps_per_run(config: SimConfig) -> bool:
+    """Whether each run takes a step of its own (a traced value): the trial soil's
+    (``soil_time_step``), or its velocity's (``travel`` without a fixed ``dt``)."""
+    return config.soil_time_step or (config.travel is not None and config.dt is None)
+
+
+def nominal_step(config: SimConfig, velocity):
+    """The step of a ``travel`` run at ``velocity`` (m/s; a number, an array or traced) in
+    the soil the configuration is sized for, s: ``cfl · h_min / (c + V)`` with ``c``
+    ``config.wave_speed`` when the step is not the trial soil's, else the paper's sand's at V
+    (:func:`jaxpen.analytic.wave_speed`).  It sets how many steps a sample spans
+    (:func:`sample_steps`), the same for every trial soil."""
+    import jax.numpy as jnp
+    from .reference.analytic import default_max_wave_speed, wave_speed
+    from .soil import SandParams
+    fixed = config.wave_speed is not None and not config.soil_time_step
+    if isinstance(velocity, (float, int, np.ndarray)):  # concrete: the compiled bound's numbers
+        v = np.asarray(velocity, float)
+        c = (np.full_like(v, config.wave_speed) if fixed
+             else np.vectorize(default_max_wave_speed)(v))
+    else:
+        v = jnp.asarray(velocity)
+        paper = jax.tree_util.tree_map(lambda x: jnp.asarray(x, v.dtype), SandParams())
+        c = jnp.asarray(config.wave_speed, v.dtype) if fixed else wave_speed(v, paper)
+    return config.cfl * smallest_cell(config) / (c + v)
+
+
+def sample_steps(config: SimConfig, velocity):
+    """Steps per output sample of a ``travel`` run at ``velocity`` (m/s; traced or an array):
+    the whole number closest to ``output_interval / nominal_step``, at least 1 and at most
+    ``layout(config).steps_per_output`` (int32)."""
+    import jax.numpy as jnp
+    if config.dt is not None:
+        return jnp.asarray(layout(config).steps_per_output, jnp.int32)
+    s = jnp.round(config.output_interval / nominal_step(config, velocity))
+    return jnp.clip(s, 1, layout(config).steps_per_output).astype(jnp.int32)
 
 
 def smallest_cell(config: SimConfig) -> float:
@@ -185,11 +234,12 @@ class Layout(NamedTuple):
     n_z: int  # cells in z: nodes j = 0..n_z at z = z_lo + j h, plus ghosts j = -1, n_z + 1
     z_lo: float  # top of the grid (z = -headroom), m
     dt: float  # time step, s (with soil_time_step: the shortest the run may take)
-    steps_per_output: int
-    n_out: int
+    steps_per_output: int  # (travel: the most, at max_velocity)
+    n_out: int  # output samples
     particles: np.ndarray  # initial particle positions (N, 2), m
     particle_area: float | np.ndarray  # r–z area of one particle (graded: of each, (N,)), m²
     radial: RadialMap | None = None  # the map r(xi) of a graded grid; None: r = h xi
+    n_steps: int = 0  # steps of a run (travel: the most any run takes, whole TRAVEL_BLOCKs)
 
     def node_radius(self, i):
         """Radius of node (or logical coordinate) ``i``, m."""
@@ -240,9 +290,16 @@ def _layout(config: SimConfig) -> Layout:
         dt_max = cfl_time_step(config)
     else:
         dt_max = config.dt
-    steps_per_output = max(1, int(math.ceil(config.output_interval / dt_max - 1e-9)))
-    dt = config.output_interval / steps_per_output
-    n_out = max(1, int(round(config.duration / config.output_interval)))
+    if config.travel is not None and config.dt is None:
+        steps_per_output, n_out, n_steps = _travel_sampling(config)
+        dt = dt_max
+    else:
+        steps_per_output = max(1, int(math.ceil(config.output_interval / dt_max - 1e-9)))
+        dt = config.output_interval / steps_per_output
+        n_out = max(1, int(round(config.duration / config.output_interval)))
+        n_steps = n_out * steps_per_output
+        if config.travel is not None:
+            n_steps = TRAVEL_BLOCK * math.ceil(n_steps / TRAVEL_BLOCK)
     ppc = config.particles_per_cell
     # Particles at the Gauss-like centres of ppc × ppc sub-cells: never on r = 0.
     # (graded: the sub-cells of the logical coordinate, each particle the area of its own)
@@ -258,7 +315,37 @@ def _layout(config: SimConfig) -> Layout:
     particles = np.stack([R.ravel(), Z.ravel()], axis=-1)
     area = (h / ppc) ** 2 if radial is None else np.repeat(width * h / ppc, len(zz))
     return Layout(h=h, n_r=n_r, n_z=n_z, z_lo=z_lo, dt=dt, steps_per_output=steps_per_output,
-                  n_out=n_out, particles=particles, particle_area=area, radial=radial)
+                  n_out=n_out, particles=particles, particle_area=area, radial=radial,
+                  n_steps=n_steps)
+
+
+#: velocities at which :func:`_travel_sampling` sizes a ``travel`` configuration's record
+_TRAVEL_GRID = 9
+#: a ``travel`` run steps in blocks of this many, each block past the test's end skipped at
+#: once (``Layout.n_steps`` a whole number of blocks)
+TRAVEL_BLOCK = 16
+
+
+def _travel_sampling(config: SimConfig) -> tuple[int, int, int]:
+    """``(steps per sample, samples, steps)`` of a ``travel`` configuration: the most steps a
+    sample spans (at ``max_velocity``), and the most samples and steps any run needs, over
+    velocities from ``travel / duration`` to ``max_velocity``, each stepping at least at the
+    shortest step ``config.wave_speed`` allows at its velocity.  Between two of the
+    velocities sampled the need is below the slower one's (a run's length over its step
+    falls with V, and its steps per sample never fall), so the largest of them bounds every
+    velocity.  The steps per sample are rounded as if 1e-3 lower, in case the run's own
+    rounding (of the traced, float32 step) falls on the other side of a half, and two
+    samples more cover the traced step's own rounding."""
+    most = max(1, int(round(config.output_interval / float(nominal_step(config,
+                                                                        config.max_velocity)))))
+    v = np.geomspace(config.travel / config.duration, config.max_velocity, _TRAVEL_GRID)
+    steps = np.clip(np.round(config.output_interval / np.asarray(nominal_step(config, v),
+                                                                  float) - 1e-3), 1, most)
+    shortest = config.cfl * smallest_cell(config) / (max_wave_speed(config) + v)
+    length = np.ceil((config.travel / v) / shortest)  # steps of each run, at most
+    samples = int(np.max(np.ceil(length / steps))) + 2
+    n_steps = int(np.max(length)) + 3 * most
+    return most, samples, TRAVEL_BLOCK * math.ceil(n_steps / TRAVEL_BLOCK)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -318,15 +405,44 @@ _FLOAT_FIELDS = ("container_radius", "soil_depth", "headroom", "duration", "outp
                  "max_velocity", "cfl", "viscosity_linear", "viscosity_quadratic")
 
 
+def slowest_velocity(config) -> float:
+    """The slowest impact velocity a configuration runs, m/s: the body crosses
+    :data:`MIN_TRAVEL_CELLS` of a cell within ``duration``, a ``travel`` run ends within it."""
+    v = MIN_TRAVEL_CELLS * config.h / config.duration
+    if config.travel is not None:
+        v = max(v, config.travel / config.duration)
+    return max(VELOCITY_RANGE[0], v)
+
+
 def _travel_problem(config, v_min) -> str | None:
-    travel = v_min * config.duration
+    moved = v_min * config.duration
+    if config.travel is not None and v_min < config.travel / config.duration * (1 - 1e-9):
+        return (f"at {v_min:g} m/s a run of travel {config.travel:g} m lasts "
+                f"{config.travel / v_min:.3g} s, past duration {config.duration:g} s: lengthen "
+                f"the duration to >= {config.travel / v_min:.3g} s (the slowest run's)")
     need = MIN_TRAVEL_CELLS * config.h
-    if travel >= need:
+    if moved >= need:
         return None
-    return (f"at {v_min:g} m/s the body moves {travel:.3g} m in duration {config.duration:g} s, "
-            f"{travel / config.h:.2g} of a cell (h = {config.h:.3g} m): the force record would be "
+    return (f"at {v_min:g} m/s the body moves {moved:.3g} m in duration {config.duration:g} s, "
+            f"{moved / config.h:.2g} of a cell (h = {config.h:.3g} m): the force record would be "
             f"the first-contact impulse of one cell of soil; lengthen the duration to >= "
             f"{need / v_min:.3g} s (or raise the velocity or the resolution)")
+
+
+def deepest_reach(config, dt=None) -> tuple[float, str]:
+    """The deepest a run's tip can go plus 4 cells, m, and how that is reckoned: ``max_velocity
+    × duration``; a ``travel`` run's travel plus two output intervals at ``max_velocity`` (it
+    ends within one sample after it); with ``dt``, the step (s) a soil of its own takes, the
+    static step count's ``max_velocity × n_out × steps per sample × dt``."""
+    four = 4 * config.h
+    if config.travel is not None:
+        return (config.travel + 2 * config.max_velocity * config.output_interval + four,
+                "travel + two output intervals at max_velocity")
+    if dt is None:
+        return config.max_velocity * config.duration + four, "max_velocity × duration"
+    lay = layout(config)
+    return (config.max_velocity * lay.n_out * lay.steps_per_output * dt + four,
+            "max_velocity × the steps' time")
 
 
 def config_problems(config, velocity=None) -> list[str]:
@@ -373,11 +489,27 @@ def config_problems(config, velocity=None) -> list[str]:
                         f"(got {config.duration:g} s, {config.output_interval:g} s)")
     if config.headroom < 2 * h:
         problems.append(f"headroom {config.headroom:g} m must be >= 2 cells ({2 * h:g} m)")
-    reach = config.max_velocity * config.duration + 4 * h
-    if config.soil_depth < reach:
-        problems.append(
-            f"soil_depth {config.soil_depth:g} m is too short: the body can reach {reach:g} m "
-            "(max_velocity × duration + 4 cells); deepen the soil or shorten the duration")
+    travel_ok = True
+    if config.travel is not None:
+        travel_ok = False
+        if not (isinstance(config.travel, float) and math.isfinite(config.travel)
+                and config.travel > 0):
+            problems.append(f"travel must be None or a distance > 0 m (got {config.travel!r})")
+        elif config.travel > config.max_velocity * config.duration * (1 + 1e-9):
+            problems.append(f"travel {config.travel:g} m is longer than max_velocity × duration "
+                            f"= {config.max_velocity * config.duration:g} m: no run would reach "
+                            "its end; lengthen the duration or shorten the travel")
+        elif config.travel < MIN_TRAVEL_CELLS * h:
+            problems.append(f"travel {config.travel:g} m is below {MIN_TRAVEL_CELLS:g} of a "
+                            f"cell (h = {h:.3g} m): lengthen it")
+        else:
+            travel_ok = True
+    if travel_ok:
+        depth, how = deepest_reach(config)
+        if config.soil_depth < depth:
+            problems.append(
+                f"soil_depth {config.soil_depth:g} m is too short: the body can reach {depth:g} "
+                f"m ({how} + 4 cells); deepen the soil or shorten the duration")
     if not 0 < config.cfl <= 1:
         problems.append(f"cfl must lie in (0, 1] (got {config.cfl:g})")
     if config.viscosity_linear < 0 or config.viscosity_quadratic < 0:
@@ -459,9 +591,9 @@ def config_problems(config, velocity=None) -> list[str]:
             problems.append(str(err))
         else:
             if not problems:
-                travel = _travel_problem(config, float(np.min(v)))
-                if travel:
-                    problems.append(travel)
+                short = _travel_problem(config, float(np.min(v)))
+                if short:
+                    problems.append(short)
     return problems
 
 

@@ -132,7 +132,7 @@ def _peak(ff, t, end, temperature, hard):
         # its static step count overruns (Result.test_end): the peak is sought before the end,
         # with an edge of a quarter sample so that it stays continuous as the samples move.
         spacing = t[..., 1:2] - t[..., 0:1]
-        ff = ff * jax.nn.sigmoid((end - t) / (0.25 * spacing))
+        ff = ff * jax.nn.sigmoid((jnp.asarray(end)[..., None] - t) / (0.25 * spacing))
     if hard:
         return jnp.max(ff)
     scale = temperature * jnp.max(jnp.abs(ff))

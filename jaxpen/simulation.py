@@ -116,10 +116,12 @@ class Result(eqx.Module):
         rho0: initial soil density, kg/m³.
         snapshots: particle snapshots, a :class:`Snapshots` (``None``: no
             ``config.outputs.snapshot_times``).
-        test_end: ``config.duration``, s, for a run that steps at its soil's own step
-            (``config.soil_time_step``) and so records past it: the samples after it are the
-            overrun of the static step count, no part of the test, and the peak force is sought
-            before it (:func:`jaxpen.signals.peak_force`); ``None`` (static): the whole record.
+        test_end: the test's end, s, for a run that records past it: ``config.duration`` for
+            one that steps at its soil's own step (``config.soil_time_step``; the samples after
+            it are the overrun of the static step count), ``config.travel / V`` for a
+            ``travel`` run (after it the samples repeat the last); no part of the test, the
+            peak force is sought before it (:func:`jaxpen.signals.peak_force`); ``None``: the
+            whole record.
     """
 
     t: Float[Array, " n_out"]
@@ -136,7 +138,7 @@ class Result(eqx.Module):
     rho0: Float[Array, ""]
     nose: AbstractNose = eqx.field(static=True)
     snapshots: Snapshots | None = None
-    test_end: float | None = eqx.field(static=True, default=None)
+    test_end: Float[Array, ""] | None = None
 
     def check(self, params: AbstractSoil | None = None) -> "Result":
         """Return ``self``; raise :class:`UnstableRunError` if any sample is flagged unstable.
@@ -152,7 +154,7 @@ class Result(eqx.Module):
 
 
 def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276.0,
-             friction=0.0, progress=False) -> Result:
+             friction=0.0, progress=False, run_time_checks=True) -> Result:
     """Run a penetration of ``config.nose`` into the sand.
 
     Args:
@@ -168,6 +170,11 @@ def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276
             of total ``layout(config).n_out``; ``False`` (default): none.  A host callback per
             output interval ticks it; the result is then computed before ``simulate``
             returns.
+        run_time_checks: ``False``: a traced velocity or friction gets no run-time range
+            check (``equinox.error_if`` is a host callback, and JAX's persistent compilation
+            cache cannot store a program that has one): for a program whose caller checks
+            them before each run (``SimConfig.validate(velocity)``,
+            :func:`jaxpen.validation.check_friction`).  Concrete ones are checked either way.
 
     Returns:
         A :class:`Result`.  ``jax.vmap`` over ``velocity`` or ``params`` and ``jax.jvp`` /
@@ -181,7 +188,8 @@ def simulate(config: SimConfig, params: AbstractSoil | None = None, velocity=276
             (inside ``jit`` / ``vmap``) raises at run time through ``equinox.error_if``.
     """
     params = soil.SandParams() if params is None else params
-    velocity, friction = validation.check_run(config, params, velocity, friction)
+    velocity, friction = validation.check_run(config, params, velocity, friction,
+                                              run_time=run_time_checks)
     dtype = jnp.dtype(config.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
     args = (config, params, jnp.asarray(velocity, dtype), jnp.asarray(friction, dtype))
@@ -236,20 +244,30 @@ def simulate_sweep(config: SimConfig, params: AbstractSoil | None = None, veloci
                                         False))(jnp.asarray(velocities, dtype))
 
 
-def time_step(config: SimConfig, params: AbstractSoil) -> Array:
+def time_step(config: SimConfig, params: AbstractSoil, velocity=None) -> Array:
     """The step a run takes, s (a traced scalar of ``config.dtype``): ``layout(config).dt``,
     or with ``config.soil_time_step`` ``cfl · h / (c + max_velocity)`` for the wave speed ``c``
     of ``params`` themselves (:func:`jaxpen.analytic.wave_speed`), continuous and
     differentiable in the constants.  The latter is at least the layout's step when
     ``config.wave_speed`` bounds ``c`` (checked before a concrete run), so the run's
-    ``layout(config)`` step count then covers at least ``config.duration``."""
-    dtype = jnp.dtype(config.dtype)
-    if not config.soil_time_step:
-        return jnp.asarray(layout(config).dt, dtype)
+    ``layout(config)`` step count then covers at least ``config.duration``.  A ``travel``
+    configuration steps at its run's own ``velocity`` (m/s) instead of ``max_velocity``: ``c``
+    then that velocity's, the soil's own with ``soil_time_step``
+    (:func:`jaxpen.config.nominal_step` otherwise)."""
+    from .config import cfl_time_step, nominal_step, smallest_cell, steps_per_run
     from .reference.analytic import wave_speed
-    from .config import cfl_time_step
-    c = wave_speed(jnp.asarray(config.max_velocity, dtype), params)
-    return cfl_time_step(config, c).astype(dtype)
+    dtype = jnp.dtype(config.dtype)
+    if not steps_per_run(config):
+        return jnp.asarray(layout(config).dt, dtype)
+    if config.travel is None:
+        c = wave_speed(jnp.asarray(config.max_velocity, dtype), params)
+        return cfl_time_step(config, c).astype(dtype)
+    if velocity is None:
+        raise ValueError("a travel configuration steps at its run's velocity: give it")
+    v = jnp.asarray(velocity, dtype)
+    if not config.soil_time_step:
+        return nominal_step(config, v).astype(dtype)
+    return (config.cfl * smallest_cell(config) / (wave_speed(v, params) + v)).astype(dtype)
 
 
 _METERS: dict = {}
@@ -265,10 +283,83 @@ def _progress_tick(ticket, k):
             meter.update(done - meter.n)
 
 
+def _travel_run(config, dynamic, state0, velocity, gauge, momentum_of, nan_in, snaps0,
+                take_snapshots, ticket, progress):
+    """The record of a ``travel`` run (:attr:`SimConfig.travel`), as :func:`_simulate`'s.
+
+    It steps in blocks of :data:`~jaxpen.config.TRAVEL_BLOCK` to its test's end ``travel / V``
+    and skips every block after it at once (a conditional per step would copy the state at
+    every step); its steps' forces are then averaged into samples of
+    :func:`~jaxpen.config.sample_steps` steps each, and the samples after the end repeat the
+    last one.  Returns the per-sample ``(force, depth, velocity, max_cfl, grid mass, soil
+    momentum, has_nan, rod force, contact pressure)``, the snapshots, the sample spacing (s)
+    and the test's end (s).
+    """
+    from .config import TRAVEL_BLOCK, sample_steps
+    lay = layout(config)
+    drive = config.drive
+    n_bins = config.outputs.pressure_bins
+    snap_idx = _snapshot_indices(config)
+    per_sample = sample_steps(config, velocity)
+    test_end = config.travel / velocity
+    samples = jnp.clip(jnp.ceil(test_end / (per_sample * dynamic.dt)), 1,
+                       lay.n_out).astype(jnp.int32)
+    n_steps = samples * per_sample  # at most lay.n_steps (config._travel_sampling)
+    # the step that closes each snapshot's sample (a sample past the end: the last step)
+    snap_steps = jnp.minimum((jnp.asarray(snap_idx) + 1) * per_sample, n_steps) - 1
+
+    def record(state, nan):
+        return (state.force, gauge(state), state.cfl,
+                state.contact_pressure if n_bins else None, drive.position(state.drive),
+                drive.velocity(state.drive), state.grid_mass, momentum_of(state), nan)
+
+    def one_step(carry, i):
+        state, nan, snaps = carry
+        state = step(config, dynamic, state)
+        nan = nan | nan_in(state, state.force)
+        if len(snap_idx):
+            snaps = take_snapshots(snaps, state, i == snap_steps)
+        return (state, nan, snaps), record(state, nan)
+
+    @jax.checkpoint
+    def block(carry, first):
+        def run(carry):
+            return jax.lax.scan(one_step, carry, first + jnp.arange(TRAVEL_BLOCK))
+
+        def hold(carry):  # past the test's end: no step taken, the record dropped below
+            out = record(carry[0], carry[1])
+            return carry, jax.tree_util.tree_map(
+                lambda x: jnp.broadcast_to(x, (TRAVEL_BLOCK,) + jnp.shape(x)), out)
+        carry, out = jax.lax.cond(first < n_steps, run, hold, carry)
+        if progress:
+            done = jnp.where(first + TRAVEL_BLOCK >= n_steps, lay.n_out,
+                             (first + TRAVEL_BLOCK) // per_sample)
+            jax.debug.callback(_progress_tick, ticket, done - 1)
+        return carry, out
+
+    (_, _, snaps), steps = jax.lax.scan(block, (state0, jnp.zeros((), bool), snaps0),
+                                        jnp.arange(0, lay.n_steps, TRAVEL_BLOCK))
+    steps = jax.tree_util.tree_map(lambda x: x.reshape((lay.n_steps,) + x.shape[2:]), steps)
+    force, rod, cfl, pressure, depth, vel, mass, momentum, nan = steps
+    i = jnp.arange(lay.n_steps)
+    sample = jnp.where(i < n_steps, i // per_sample, lay.n_out)  # (lay.n_out: dropped)
+    held = jnp.minimum(jnp.arange(lay.n_out), samples - 1)  # past the end: the last sample
+    end = (held + 1) * per_sample - 1  # each sample's last step
+
+    def mean(x):
+        total = jax.ops.segment_sum(x, sample, lay.n_out + 1)[:lay.n_out]
+        return (total / per_sample.astype(x.dtype))[held]
+
+    cfl = jax.ops.segment_max(cfl, sample, lay.n_out + 1)[:lay.n_out][held]
+    return (mean(force), depth[end], vel[end], cfl, mass[end], momentum[end], nan[end],
+            mean(rod), mean(pressure) if n_bins else None, snaps, per_sample * dynamic.dt,
+            test_end)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 5))
 def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=False) -> Result:
     lay = layout(config)
-    dt = time_step(config, params)
+    dt = time_step(config, params, velocity)
     dynamic = Dynamic(params=params, friction=friction, dt=dt)
     state0 = init_state(config, params, velocity)
     drive = config.drive
@@ -277,53 +368,67 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
     n_bins = config.outputs.pressure_bins
     snap_idx = _snapshot_indices(config)
     n_snap = len(snap_idx)
-
     def gauge(state):
         return drive.rod_force(state.drive) if has_rod else jnp.zeros((), state.force.dtype)
-
-    def one_step(carry, _):
-        state, f_sum, rod_sum, cfl_max, p_sum = carry
-        state = step(config, dynamic, state)
-        if n_bins:
-            p_sum = p_sum + state.contact_pressure
-        return (state, f_sum + state.force, rod_sum + gauge(state),
-                jnp.maximum(cfl_max, state.cfl), p_sum), None
-
-    @jax.checkpoint
-    def interval(state):
-        zero = jnp.zeros((), state.force.dtype)
-        p0 = jnp.zeros((n_bins,), state.force.dtype) if n_bins else None
-        (state, f_sum, rod_sum, cfl_max, p_sum), _ = jax.lax.scan(
-            one_step, (state, zero, zero, zero, p0), None, length=lay.steps_per_output)
-        n = lay.steps_per_output
-        return state, f_sum / n, rod_sum / n, cfl_max, (p_sum / n if n_bins else None)
 
     def particle_fields(P):
         return (P.x[:, 0], P.x[:, 1], P.rho, P.p, P.v)
 
-    def outer(carry, k):
-        state, nan_seen, snaps = carry
-        state, force, rod, cfl, pressure = interval(state)
-        if progress:
-            jax.debug.callback(_progress_tick, ticket, k)
+    def momentum_of(state):
         P = state.particles
-        momentum = 2 * np.pi * jnp.sum(P.mass * P.v[:, 1])
-        nan = nan_seen | jnp.isnan(force) | jnp.any(jnp.isnan(P.rho)) | jnp.any(jnp.isnan(P.x))
-        if n_snap:
-            hit = k == jnp.asarray(snap_idx)  # (n_snap,)
-            snaps = tuple(
-                jnp.where(hit.reshape((n_snap,) + (1,) * a.ndim), a[None], buf)
-                for a, buf in zip(particle_fields(P), snaps))
-        out = (force, drive.position(state.drive), drive.velocity(state.drive), cfl,
-               state.grid_mass, momentum, nan, rod, pressure)
-        return (state, nan, snaps), out
+        return 2 * np.pi * jnp.sum(P.mass * P.v[:, 1])
+
+    def nan_in(state, force):
+        P = state.particles
+        return jnp.isnan(force) | jnp.any(jnp.isnan(P.rho)) | jnp.any(jnp.isnan(P.x))
 
     snaps0 = (tuple(jnp.zeros((n_snap,) + a.shape, a.dtype)
                     for a in particle_fields(state0.particles)) if n_snap else None)
-    (_, _, snaps), (force, depth, vel, cfl, mass, momentum, nan, rod_force, pressure) = \
-        jax.lax.scan(outer, (state0, jnp.zeros((), bool), snaps0), jnp.arange(lay.n_out),
-                     length=lay.n_out)
-    spacing = lay.steps_per_output * dt  # the output interval, s (config's, or the soil's)
+
+    def take_snapshots(snaps, state, hit):
+        return tuple(jnp.where(hit.reshape((n_snap,) + (1,) * a.ndim), a[None], buf)
+                     for a, buf in zip(particle_fields(state.particles), snaps))
+
+    if config.travel is None:
+        test_end = config.duration if config.soil_time_step else None
+        spacing = lay.steps_per_output * dt  # the output interval, s (config's, or the soil's)
+
+        def one_step(carry, _):
+            state, f_sum, rod_sum, cfl_max, p_sum = carry
+            state = step(config, dynamic, state)
+            if n_bins:
+                p_sum = p_sum + state.contact_pressure
+            return (state, f_sum + state.force, rod_sum + gauge(state),
+                    jnp.maximum(cfl_max, state.cfl), p_sum), None
+
+        @jax.checkpoint
+        def interval(state):
+            zero = jnp.zeros((), state.force.dtype)
+            p0 = jnp.zeros((n_bins,), state.force.dtype) if n_bins else None
+            (state, f_sum, rod_sum, cfl_max, p_sum), _ = jax.lax.scan(
+                one_step, (state, zero, zero, zero, p0), None, length=lay.steps_per_output)
+            n = lay.steps_per_output
+            return state, f_sum / n, rod_sum / n, cfl_max, (p_sum / n if n_bins else None)
+
+        def outer(carry, k):
+            state, nan_seen, snaps = carry
+            state, force, rod, cfl, pressure = interval(state)
+            if progress:
+                jax.debug.callback(_progress_tick, ticket, k)
+            nan = nan_seen | nan_in(state, force)
+            if n_snap:
+                snaps = take_snapshots(snaps, state, k == jnp.asarray(snap_idx))
+            out = (force, drive.position(state.drive), drive.velocity(state.drive), cfl,
+                   state.grid_mass, momentum_of(state), nan, rod, pressure)
+            return (state, nan, snaps), out
+
+        (_, _, snaps), (force, depth, vel, cfl, mass, momentum, nan, rod_force, pressure) = \
+            jax.lax.scan(outer, (state0, jnp.zeros((), bool), snaps0), jnp.arange(lay.n_out),
+                         length=lay.n_out)
+    else:
+        (force, depth, vel, cfl, mass, momentum, nan, rod_force, pressure, snaps, spacing,
+         test_end) = _travel_run(config, dynamic, state0, velocity, gauge, momentum_of, nan_in,
+                                 snaps0, take_snapshots, ticket, progress)
     t = jnp.arange(1, lay.n_out + 1, dtype=force.dtype) * spacing
     unstable = nan | (jax.lax.cummax(cfl) > _CFL_LIMIT)
     contact_pressure = None
@@ -343,4 +448,4 @@ def _simulate(config: SimConfig, params, velocity, friction, ticket, progress=Fa
                   contact_pressure=contact_pressure, max_cfl=cfl, total_mass=mass,
                   soil_momentum=momentum, has_nan=nan, unstable=unstable, rho0=params.rho0,
                   nose=config.nose, snapshots=snapshots,
-                  test_end=config.duration if config.soil_time_step else None)
+                  test_end=None if test_end is None else jnp.asarray(test_end, force.dtype))

@@ -38,7 +38,8 @@ import numpy as np
 # The configuration's own checks and limits live beside SimConfig; re-exported here.
 from .config import (HALF_ANGLE_RANGE, MIN_CELLS_PER_RADIUS, MIN_TRAVEL_CELLS, RADIUS_RANGE,
                      VELOCITY_RANGE, CoarseResolutionWarning, _HALF_ANGLE_HINT, cfl_time_step,
-                     check_velocity, config_problems, layout, validate_config)
+                     check_velocity, config_problems, deepest_reach, layout, slowest_velocity,
+                     validate_config)
 
 __all__ = [
     "VELOCITY_RANGE", "FRICTION_MAX", "RADIUS_RANGE", "HALF_ANGLE_RANGE", "MIN_CELLS_PER_RADIUS",
@@ -157,7 +158,7 @@ def _time_step_problem(config, params) -> str | None:
                     f"with soil_time_step the run would end before config.duration; set "
                     f"config.wave_speed >= {c:.0f} (jaxpen.analytic.max_wave_speed)")
         dt = cfl_time_step(config, c)
-        reach = config.max_velocity * lay.n_out * lay.steps_per_output * dt + 4 * lay.h
+        reach, _ = deepest_reach(config, dt)
         if reach > config.soil_depth:
             return (f"with soil_time_step these soil constants take steps of {dt:.3g} s, "
                     f"{bound / c:.3g} x the number of steps' own, and the body can reach "
@@ -196,13 +197,14 @@ def _mass_problem(config, params) -> str | None:
             f"a mass >= {slab:.3g} kg or raise the resolution")
 
 
-def check_run(config, params, velocity, friction):
+def check_run(config, params, velocity, friction, run_time: bool = True):
     """Everything :func:`jaxpen.simulate` checks before it runs; returns ``(velocity,
     friction)``.
 
     Concrete inputs are checked here (``ValueError``); traced ones (inside ``jit``, ``vmap``,
     ``grad``) pass through ``equinox.error_if``, which raises at run time if any value leaves its
-    range, so that no out-of-range input ever gives a number.
+    range, so that no out-of-range input ever gives a number; ``run_time=False`` leaves them to
+    the caller, who checks them before each run.
     """
     import equinox as eqx
     import jax.numpy as jnp
@@ -215,15 +217,17 @@ def check_run(config, params, velocity, friction):
             raise ValueError("invalid run: " + problem)
     lo, hi = VELOCITY_RANGE
     v_hi = min(hi, config.max_velocity)
-    v_lo = max(lo, MIN_TRAVEL_CELLS * config.h / config.duration)
-    if traced_v:
+    v_lo = slowest_velocity(config)
+    if traced_v and run_time:
         v = jnp.asarray(velocity)
         velocity = eqx.error_if(
             velocity, ~(jnp.isfinite(v) & (v >= v_lo) & (v <= v_hi)),
             f"velocity outside [{v_lo:.4g}, {v_hi:g}] m/s (the soil model's range {lo:g}–{hi:g} "
-            f"m/s, config.max_velocity, and at least {MIN_TRAVEL_CELLS:g} cell of travel in "
-            "config.duration); check the velocities given to simulate")
+            f"m/s, config.max_velocity, and at least {MIN_TRAVEL_CELLS:g} cell of travel, or "
+            "config.travel, within config.duration); check the velocities given to simulate")
     if _is_traced(friction):
+        if not run_time:
+            return velocity, friction
         f = jnp.asarray(friction)
         friction = eqx.error_if(
             friction, ~(jnp.isfinite(f) & (f >= 0) & (f <= FRICTION_MAX)),

@@ -229,3 +229,49 @@ def test_soil_time_step_follows_the_constants_and_differentiates_through_them():
     with pytest.raises(ValueError, match="rigid body"):  # the rod's sub-steps are static
         jaxpen.simulate(dataclasses.replace(cfg, drive=jaxpen.MeasuringRod(radius=0.005)),
                         PARAMS, 276.0)
+
+
+def test_a_travel_run_is_the_one_velocity_run_cut_at_its_end_by_one_program():
+    """``SimConfig(travel=...)``: one compiled program runs every velocity in ``[travel /
+    duration, max_velocity]``; each run is the run a configuration of its own velocity makes
+    (its own step, its samples of the same whole number of steps) up to its end ``travel /
+    V``, after which the samples repeat the last; forward and reverse mode through it agree
+    with central differences; a velocity too slow for the duration is refused."""
+    from jaxpen import analytic
+    from jaxpen.config import cfl_time_step, layout, sample_steps
+    c = analytic.max_wave_speed(400.0, PARAMS)
+    travel = 1.5e-3
+    cfg = dataclasses.replace(TINY, soil_time_step=True, wave_speed=1.05 * c, travel=travel,
+                              max_velocity=400.0, duration=travel / 250.0)
+    run = jax.jit(lambda soil, v: jaxpen.simulate(cfg, soil, v, run_time_checks=False))
+    for v in (400.0, 250.0):  # (the one-velocity run at the fastest only: the most skipped)
+        res = run(PARAMS, jnp.asarray(v))
+        assert float(res.test_end) == pytest.approx(travel / v, rel=1e-12)
+        steps = int(sample_steps(cfg, jnp.asarray(v)))
+        own = dataclasses.replace(cfg, travel=None, max_velocity=v, duration=travel / v)
+        own = dataclasses.replace(own, output_interval=steps * cfl_time_step(own))
+        last = int(np.ceil(travel / v / float(res.t[0]) - 1e-9))  # samples to the end
+        assert float(res.t[last - 1]) >= travel / v > float(res.t[last - 2])
+        if v == 400.0:
+            alone = jaxpen.simulate(own, PARAMS, v).check()
+            assert layout(own).n_out >= last  # (it overruns the end: its own step count)
+            np.testing.assert_allclose(np.asarray(res.t[:last]), np.asarray(alone.t[:last]),
+                                       rtol=1e-12)
+            np.testing.assert_allclose(np.asarray(res.force[:last]),
+                                       np.asarray(alone.force[:last]), rtol=1e-9,
+                                       atol=1e-9 * float(jnp.max(alone.force)))
+        assert np.all(np.asarray(res.force[last:]) == float(res.force[last - 1]))
+        assert np.all(np.asarray(res.depth[last:]) == float(res.depth[last - 1]))
+    assert run._cache_size() == 1  # one compilation for both velocities
+
+    def mean_force(a):
+        return jnp.mean(run(PARAMS.replace(A=a), jnp.asarray(300.0)).force[:6])
+
+    a0 = float(PARAMS.A)
+    fd = central_difference(mean_force, a0, rel_step=1e-5)
+    np.testing.assert_allclose(jax.jvp(mean_force, (a0,), (1.0,))[1], fd, rtol=1e-3)
+    np.testing.assert_allclose(jax.grad(mean_force)(a0), fd, rtol=1e-3)
+    with pytest.raises(ValueError, match="travel"):
+        jaxpen.simulate(cfg, PARAMS, 200.0)
+    with pytest.raises(ValueError, match="travel"):
+        jaxpen.simulate(dataclasses.replace(cfg, travel=2.0), PARAMS, 300.0)

@@ -25,7 +25,7 @@ R = 0.01
 
 def test_each_velocity_runs_only_as_long_as_it_needs():
     assert calibrate.MPMModel().batch_spread == 1.0  # by default every velocity on its own
-    model = calibrate.MPMModel(resolution=4, batch_spread=1.5)
+    model = calibrate.MPMModel(resolution=4, batch_spread=1.5, program_per_nose=False)
     nose = model.nose("flat", 0.0, R)  # its edge rounded by half a cell: length h/2
     assert nose.length == pytest.approx(0.5 * R / 4)
     d = {v: model.duration(nose, v) for v in (100.0, 150.0, 400.0, 600.0)}
@@ -45,8 +45,34 @@ def test_each_velocity_runs_only_as_long_as_it_needs():
     # 400 m/s body's travel over the 100 m/s test's duration (16 R + 8 R)
     for b in batches:
         assert model.config("flat", 0.0, R, b).soil_depth <= 14.0 * R
-    assert calibrate.MPMModel(resolution=4, batch_spread=5.0).batches(
+    assert calibrate.MPMModel(resolution=4, batch_spread=5.0, program_per_nose=False).batches(
         nose, [100.0, 400.0])[0].size == 2
+
+
+def test_one_program_runs_every_velocity_of_a_nose_each_as_long_as_its_test():
+    """By default a nose's velocities share one configuration (``SimConfig.travel``: each run
+    ends at its own test's end), sized for the slowest and the fastest; a velocity that
+    ``max_duration`` cuts short runs on its own, and vmapped batches need one program per
+    batch."""
+    model = calibrate.MPMModel(resolution=4)
+    rows = [("flat", 0.0, v) for v in (100.0, 200.0, 400.0)] + [("cone", 30.0, 300.0)]
+    tests = TestSet(tuple(Measurement(k, a, R, v, "peak_force", 1.0, 1.0, "x")
+                          for k, a, v in rows))
+    runs = model.runs(tests, None)
+    assert [float(vs[0]) for _, vs, _ in runs] == [400.0, 200.0, 100.0, 300.0]
+    flat = model.nose("flat", 0.0, R)
+    shared, alone = runs[0][0], runs[2][0]
+    assert runs[1][0] is shared and shared.travel == pytest.approx(model.travel(flat))
+    assert shared.duration == pytest.approx(model.travel(flat) / 200.0)
+    assert shared.max_velocity == 400.0
+    assert shared.soil_depth <= 14.0 * R  # as deep as one test's travel needs
+    assert alone.travel is None and alone.duration == model.max_duration  # cut short: alone
+    assert runs[3][0].travel is not None and runs[3][0].nose != shared.nose
+    assert [rows for _, _, rows in runs] == [[2], [1], [0], [3]]
+    own = calibrate.MPMModel(resolution=4, program_per_nose=False).runs(tests, None)
+    assert len({cfg for cfg, _, _ in own}) == 4
+    with pytest.raises(ValueError, match="program_per_nose"):
+        calibrate.MPMModel(resolution=4, batch_spread=1.5)
 
 
 def test_time_step_follows_the_trial_constants():

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import safe_sqrt
-from ..config import SimConfig, layout, limit_step
+from ..config import SimConfig, layout, limit_step, steps_per_run
 from .contact import Body, bin_pressure
 from .shapes import stencil
 from .transfers import g2p, p2g
@@ -96,11 +96,12 @@ def _grid_constants(config: SimConfig, dtype):
 
 
 def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
-    """Advance the state by one time step: ``layout(config).dt`` (a static number), or with
-    ``config.soil_time_step`` the traced ``dynamic.dt``."""
+    """Advance the state by one time step: ``layout(config).dt`` (a static number), or the
+    run's own traced ``dynamic.dt`` (``config.soil_time_step`` or ``config.travel``:
+    :func:`jaxpen.config.steps_per_run`)."""
     lay = layout(config)
     h = lay.h
-    dt = dynamic.dt if config.soil_time_step else lay.dt
+    dt = dynamic.dt if steps_per_run(config) else lay.dt
     params = dynamic.params
     P = state.particles
     dtype = P.x.dtype
