@@ -279,7 +279,7 @@ def estimate_cost(config, batch: int = 1, tangents: int = 0) -> Cost:
     (``tangents``: forward-mode tangents carried, e.g. the free constants of a jacfwd)."""
     lay = layout(config)
     n = len(lay.particles)
-    steps = lay.n_out * lay.steps_per_output
+    steps = lay.n_steps  # (a travel configuration: its slowest run's, at most)
     width = 1 + tangents
     per = BYTES_PER_PARTICLE["float32" if config.dtype == "float32" else "float64"]
     item = 4 if config.dtype == "float32" else 8
