@@ -304,7 +304,9 @@ def _travel_run(config, dynamic, state0, velocity, gauge, momentum_of, nan_in, s
     test_end = config.travel / velocity
     samples = jnp.clip(jnp.ceil(test_end / (per_sample * dynamic.dt)), 1,
                        lay.n_out).astype(jnp.int32)
-    n_steps = samples * per_sample  # at most lay.n_steps (config._travel_sampling)
+    # at most lay.n_steps (config._travel_sampling); the last block's steps after it are taken
+    # and their records dropped: they are no part of the test
+    n_steps = samples * per_sample
     # the step that closes each snapshot's sample (a sample past the end: the last step)
     snap_steps = jnp.minimum((jnp.asarray(snap_idx) + 1) * per_sample, n_steps) - 1
 
