@@ -270,7 +270,8 @@ def test_a_travel_run_is_the_one_velocity_run_cut_at_its_end_by_one_program():
     a0 = float(PARAMS.A)
     fd = central_difference(mean_force, a0, rel_step=1e-5)
     np.testing.assert_allclose(jax.jvp(mean_force, (a0,), (1.0,))[1], fd, rtol=1e-3)
-    np.testing.assert_allclose(jax.grad(mean_force)(a0), fd, rtol=1e-3)
+    # (jitted: one program for the forward and the adjoint sweep)
+    np.testing.assert_allclose(jax.jit(jax.grad(mean_force))(a0), fd, rtol=1e-3)
     with pytest.raises(ValueError, match="travel"):
         jaxpen.simulate(cfg, PARAMS, 200.0)
     with pytest.raises(ValueError, match="travel"):
