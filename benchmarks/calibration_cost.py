@@ -31,8 +31,9 @@ times after one compiling call, so that each ratio is measured under the same lo
 
 ``--compile-cost N1,N2``: what the demo's programs (APIC on the uniform grid, float32) cost to
 compile against a run of each, one program after the other in one thread, with one program per
-velocity and with one per nose (``MPMModel(program_per_nose=True)``, the default).  XLA reads ``XLA_FLAGS`` once, at its start, so compare settings in separate processes,
-one after the other on an otherwise idle machine::
+velocity and with one per nose (``MPMModel(program_per_nose=True)``, the default).  XLA reads
+``XLA_FLAGS`` once, at its start, so compare settings in separate processes, one after the
+other on an otherwise idle machine::
 
     .venv/bin/python benchmarks/calibration_cost.py --compile-cost 4,7 \
         --data calibrate/data/continuum_twin.csv

@@ -367,6 +367,10 @@ class MPMModel(Model):
         """Simulated time a test at ``velocity`` (m/s) needs, s."""
         return min(self.travel(nose) / float(velocity), self.max_duration)
 
+    def cut_short(self, nose, velocity: float) -> bool:
+        """Whether ``max_duration`` ends a test at ``velocity`` (m/s) before its travel."""
+        return self.travel(nose) / float(velocity) > self.max_duration
+
     def batches(self, nose, velocities) -> list[np.ndarray]:
         """The velocities (m/s) split into vmapped batches of similar duration, fastest
         first."""
@@ -447,7 +451,7 @@ class MPMModel(Model):
         v_max = float(np.max(velocities))
         h = radius / self.resolution
         travel = self.travel(nose) if shared else None
-        if shared and duration < travel / float(np.min(velocities)) * (1 - 1e-12):
+        if shared and self.cut_short(nose, np.min(velocities)):
             raise ValueError(f"max_duration {self.max_duration:g} s cuts the test at "
                              f"{float(np.min(velocities)):g} m/s short: it runs on its own")
         reach = travel if shared else v_max * duration
@@ -515,8 +519,7 @@ class MPMModel(Model):
             alone = velocities
             if self.program_per_nose:  # one program; a run of each velocity, fastest first
                 full = np.array(sorted({float(v) for v in velocities
-                                        if self.travel(nose) / v <= self.max_duration},
-                                       reverse=True))
+                                        if not self.cut_short(nose, v)}, reverse=True))
                 alone = [v for v in velocities if v not in full]
                 if full.size:
                     cfg = self.config(nose_kind, half_angle, radius, full, shared=True,
@@ -541,19 +544,18 @@ class MPMModel(Model):
                 _PROGRAMS.pop(next(iter(_PROGRAMS)))  # the oldest
             width = self.filter_width
 
-            def observables(result):
-                return jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
+            def observables(result):  # NaN for an unstable run
+                values = jnp.stack([OBSERVABLES[name].read(result, width) for name in needed])
+                return jnp.where(jnp.any(result.unstable), jnp.nan, values)
 
+            # the velocities checked before the program runs, not in it: it then has no host
+            # callback, and JAX's persistent cache can keep it
             if config.travel is not None:  # the nose's program, at one of its velocities
                 shared_key = (config, None, needed, self.filter_width)
                 if shared_key not in _PROGRAMS:
                     def shared(params, velocity):
-                        # the velocity checked below, not in the program: it then has no
-                        # host callback, and JAX's persistent cache can keep it
-                        result = jaxpen.simulate(config, params, velocity,
-                                                 run_time_checks=False)
-                        bad = jnp.any(result.unstable)
-                        return jnp.where(bad, jnp.nan, observables(result))[None]
+                        return observables(jaxpen.simulate(config, params, velocity,
+                                                           run_time_checks=False))[None]
                     _PROGRAMS[shared_key] = jax.jit(shared)
                 program = _PROGRAMS[shared_key]
                 (v,) = velocities
@@ -563,13 +565,8 @@ class MPMModel(Model):
                                                        repr(cache_key))
                 return _PROGRAMS[cache_key]
 
-            def run(params):
-                # the velocities checked in simulate_sweep, not in the program: it then has no
-                # host callback, and JAX's persistent cache can keep it
-                results = jaxpen.simulate_sweep(config, params, velocities)
-                values = jax.vmap(observables)(results)
-                bad = jnp.any(results.unstable, axis=-1)
-                return jnp.where(bad[:, None], jnp.nan, values)
+            def run(params):  # (simulate_sweep checks the velocities)
+                return jax.vmap(observables)(jaxpen.simulate_sweep(config, params, velocities))
 
             # the store (off unless a command turns it on) reads a result it has kept
             _PROGRAMS[cache_key] = runstore.stored(jax.jit(run), repr(cache_key))

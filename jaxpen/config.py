@@ -163,11 +163,13 @@ def max_wave_speed(config: SimConfig) -> float:
     return default_max_wave_speed(config.max_velocity)
 
 
-def cfl_time_step(config: SimConfig, wave_speed=None):
-    """The step ``cfl · h / (c + max_velocity)``, s, for the wave speed ``c`` (m/s; a number or
-    a traced array); default the static estimate :func:`max_wave_speed` of ``config``."""
+def cfl_time_step(config: SimConfig, wave_speed=None, velocity=None):
+    """The step ``cfl · h / (c + V)``, s, for the wave speed ``c`` (m/s; a number or a traced
+    array; default the static estimate :func:`max_wave_speed` of ``config``) and the body
+    speed ``V`` (m/s, the same kinds; default ``config.max_velocity``)."""
     c = max_wave_speed(config) if wave_speed is None else wave_speed
-    return config.cfl * smallest_cell(config) / (c + config.max_velocity)
+    v = config.max_velocity if velocity is None else velocity
+    return config.cfl * smallest_cell(config) / (c + v)
 
 
 def limit_step(config: SimConfig, dt=None):
@@ -206,7 +208,7 @@ def nominal_step(config: SimConfig, velocity):
         v = jnp.asarray(velocity)
         paper = jax.tree_util.tree_map(lambda x: jnp.asarray(x, v.dtype), SandParams())
         c = jnp.asarray(config.wave_speed, v.dtype) if fixed else wave_speed(v, paper)
-    return config.cfl * smallest_cell(config) / (c + v)
+    return cfl_time_step(config, c, v)
 
 
 def sample_steps(config: SimConfig, velocity):
@@ -341,7 +343,7 @@ def _travel_sampling(config: SimConfig) -> tuple[int, int, int]:
     v = np.geomspace(config.travel / config.duration, config.max_velocity, _TRAVEL_GRID)
     steps = np.clip(np.round(config.output_interval / np.asarray(nominal_step(config, v),
                                                                   float) - 1e-3), 1, most)
-    shortest = config.cfl * smallest_cell(config) / (max_wave_speed(config) + v)
+    shortest = cfl_time_step(config, velocity=v)
     length = np.ceil((config.travel / v) / shortest)  # steps of each run, at most
     samples = int(np.max(np.ceil(length / steps))) + 2
     n_steps = int(np.max(length)) + 3 * most

@@ -254,7 +254,7 @@ def time_step(config: SimConfig, params: AbstractSoil, velocity=None) -> Array:
     configuration steps at its run's own ``velocity`` (m/s) instead of ``max_velocity``: ``c``
     then that velocity's, the soil's own with ``soil_time_step``
     (:func:`jaxpen.config.nominal_step` otherwise)."""
-    from .config import cfl_time_step, nominal_step, smallest_cell, steps_per_run
+    from .config import cfl_time_step, nominal_step, steps_per_run
     from .reference.analytic import wave_speed
     dtype = jnp.dtype(config.dtype)
     if not steps_per_run(config):
@@ -267,7 +267,7 @@ def time_step(config: SimConfig, params: AbstractSoil, velocity=None) -> Array:
     v = jnp.asarray(velocity, dtype)
     if not config.soil_time_step:
         return nominal_step(config, v).astype(dtype)
-    return (config.cfl * smallest_cell(config) / (wave_speed(v, params) + v)).astype(dtype)
+    return cfl_time_step(config, wave_speed(v, params), v).astype(dtype)
 
 
 _METERS: dict = {}
