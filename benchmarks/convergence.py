@@ -25,6 +25,7 @@ model's pair of resolutions extrapolated to a finer one, against the sharp edge 
 
     .venv/bin/python benchmarks/convergence.py                           # default contact
     .venv/bin/python benchmarks/convergence.py --contact band            # the node-band contact
+    .venv/bin/python benchmarks/convergence.py --grid-frame body --contact band0  # face on the grid
     .venv/bin/python benchmarks/convergence.py --budget --resolutions 6,12
     .venv/bin/python benchmarks/convergence.py --json out.json           # machine-readable
     .venv/bin/python benchmarks/convergence.py --transfer fmpm:16 --cfls 0.5,0.25,0.1 --resolutions 6
@@ -59,6 +60,10 @@ CONTACTS = {
     # the penalty whose frequency follows the step, 0.5 / dt (the tables that name it)
     "penalty-step": jaxpen.ParticlePenalty(follows_step=True),
     "band": jaxpen.NodeBandContact(),
+    # the node contact at and inside the surface only: with --grid-frame body a flat face
+    # and the cylinder lie on grid lines, and it holds their nodes as walls
+    "band0": jaxpen.NodeBandContact(band=0.0),
+    "penalty-walls": jaxpen.ParticlePenalty(node_walls=True),
     "detected": jaxpen.ParticleDetectedNodeContact(),
 }
 
@@ -113,7 +118,7 @@ def _options(args):
             "body_cut": None if args.body_cut is None else jaxpen.BodyCut(args.body_cut),
             "radial_grading": args.radial_grading, "particles_per_cell": args.particles_per_cell,
             "viscosity_linear": linear, "viscosity_quadratic": quadratic,
-            "volumetric": args.volumetric,
+            "volumetric": args.volumetric, "grid_frame": args.grid_frame,
             **({} if args.container is None else {"container_radius": args.container * R})}
 
 
@@ -146,7 +151,19 @@ def _cases(cells, overrides):
     return flat, hemi, cone, piston
 
 
-def measure(cells, overrides, which=("flat", "hemi", "cone", "piston")):
+#: the cases of a resolution (``--cases``)
+CASES = ("flat", "hemi", "cone", "piston")
+
+
+def _cases_arg(text):
+    cases = tuple(x.strip() for x in text.split(",") if x.strip())
+    unknown = [c for c in cases if c not in CASES]
+    if unknown or not cases:
+        raise argparse.ArgumentTypeError(f"cases {text!r}: give some of {','.join(CASES)}")
+    return cases
+
+
+def measure(cells, overrides, which=CASES):
     """All series at one resolution; returns {series: value} and {case: cost}."""
     flat, hemi, cone, piston = _cases(cells, overrides)
     out, cost = {}, {}
@@ -343,7 +360,7 @@ def convergence(args):
     costs = {}
     for c in args.resolutions:
         t0 = time.perf_counter()
-        rows[c], costs[c] = measure(c, overrides)
+        rows[c], costs[c] = measure(c, overrides, args.cases)
         print(f"{c} cells/R done in {time.perf_counter() - t0:.0f} s: "
               + ", ".join(f"{k} {v:.4g}" for k, v in rows[c].items() if not isinstance(v, list)),
               flush=True)
@@ -365,6 +382,8 @@ def render(rows, costs, contact):
     print("|---" * (len(cells) + 3 + bool(pair)) + "|")
     summary = {}
     for key, label in SERIES:
+        if not all(key in rows[c] for c in cells):
+            continue  # (a case --cases left out)
         vals = [rows[c][key] for c in cells]
         # (fewer than three resolutions: no order; one: no extrapolation either)
         p, fstar = (observed_order(cells=cells, values=vals) if len(cells) >= 3
@@ -388,15 +407,18 @@ def render(rows, costs, contact):
             line += f" | {ext:.3g} ({(ext / fstar - 1) * 100:+.1f}%)"
             summary[key]["extrapolated_6_8"] = ext
         print(line + " |")
-    vals = [rows[c]["piston"] for c in cells]
-    print("| wide piston plateau vs exact σ (%) | " + " | ".join(f"{v:+.2f}" for v in vals)
-          + " | – | 0 (exact) |" + (" |" if pair else ""))
-    summary["piston"] = dict(values=vals)
-    vals = [rows[c]["flat_max_sample"] for c in cells]
-    print("| flat: largest 1 µs sample / σS | " + " | ".join(f"{v:.2f}" for v in vals)
-          + " | – | ≤ 1.1 (target) |" + (" |" if pair else ""))
-    summary["flat_max_sample"] = dict(values=vals)
-    if 8 in rows and 16 in rows:
+    if all("piston" in rows[c] for c in cells):
+        vals = [rows[c]["piston"] for c in cells]
+        print("| wide piston plateau vs exact σ (%) | " + " | ".join(f"{v:+.2f}" for v in vals)
+              + " | – | 0 (exact) |" + (" |" if pair else ""))
+        summary["piston"] = dict(values=vals)
+    has_flat = all("flat_qs" in rows[c] for c in cells)
+    if has_flat:
+        vals = [rows[c]["flat_max_sample"] for c in cells]
+        print("| flat: largest 1 µs sample / σS | " + " | ".join(f"{v:.2f}" for v in vals)
+              + " | – | ≤ 1.1 (target) |" + (" |" if pair else ""))
+        summary["flat_max_sample"] = dict(values=vals)
+    if has_flat and 8 in rows and 16 in rows:
         e8, e16 = np.asarray(rows[8]["flat_early"]), np.asarray(rows[16]["flat_early"])
         change = np.abs(e16 - e8).max() / np.abs(e16).max()
         print(f"\nflat early history (1 µs samples of the first 10 µs, kN):\n"
@@ -485,6 +507,11 @@ def main():
     ap.add_argument("--container", type=float, metavar="RADII",
                     help="the container's radius in nose radii for the flat, hemisphere and "
                          "cone runs (default SimConfig's, 4); the piston fills its own")
+    ap.add_argument("--cases", default=CASES, type=_cases_arg,
+                    help=f"the cases to run, some of {','.join(CASES)} (default all)")
+    ap.add_argument("--grid-frame", default=default.grid_frame, choices=jaxpen.config.GRID_FRAMES,
+                    help="the grid fixed to the container (default) or moving with the body "
+                         "(the face and the cylinder on grid lines; with --contact band0)")
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
@@ -501,7 +528,8 @@ def main():
     print(f"transfer {args.transfer!r}, {args.dtype}, body cut {_options(args)['body_cut']!r}, "
           f"radial grading {args.radial_grading!r}, {args.particles_per_cell} particles per "
           f"cell and axis, viscosity {args.viscosity[0]:g} (linear), {args.viscosity[1]:g} "
-          f"(quadratic), {args.volumetric} density rate", flush=True)
+          f"(quadratic), {args.volumetric} density rate, the grid in the {args.grid_frame}'s "
+          "frame", flush=True)
     if args.piston_history:  # (with --cfls: at each step too)
         out = piston_history(args)
     elif args.budget:

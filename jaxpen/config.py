@@ -96,6 +96,13 @@ class SimConfig(eqx.Module):
             whose forces do not depend on the step; :class:`~jaxpen.APIC`, ``PICFLIP``).
         body_cut, radial_grading: ``None`` (default) or a :class:`~jaxpen.BodyCut` (soil off
             the body's nodes), a :class:`~jaxpen.RadialGrading` (cells growing toward the wall).
+        grid_frame: ``"container"`` (default: the grid is fixed to the container, the body
+            moves through it) or ``"body"`` (the grid moves with the body, the inverse
+            experiment's frame: the tip and a flat face stay on a grid line and the cylinder
+            ``r = R`` on a node row at every step; the grid extends upward by the deepest
+            reach, and the container's bottom, fixed in the soil, acts at the nodes at or
+            below it).  Only the grid moves: the particles, the body and the forces stay in
+            the container's frame, so no inertial force appears, in free flight either.
         volumetric: the density rate: ``"particle"`` (default: each particle's own) or
             ``"cell"`` (the mean dilatation of its cell, against locking; behind a shock it
             leaves alternate rows of particles about ±4 % apart in density).
@@ -130,6 +137,7 @@ class SimConfig(eqx.Module):
     transfer: AbstractTransfer = eqx.field(static=True, default=FMPM(6, affine=True))
     body_cut: BodyCut | None = eqx.field(static=True, default=None)
     radial_grading: RadialGrading | None = eqx.field(static=True, default=None)
+    grid_frame: str = eqx.field(static=True, default="container")
     dtype: str = eqx.field(static=True, default="float64")
     outputs: Outputs = eqx.field(static=True, default=Outputs())
 
@@ -234,7 +242,7 @@ class Layout(NamedTuple):
     h: float  # grid spacing (with radial grading: the smallest, in r; always that in z), m
     n_r: int  # cells in r: nodes i = 0..n_r at r = i h, plus ghosts i = -1 (mirror), n_r + 1
     n_z: int  # cells in z: nodes j = 0..n_z at z = z_lo + j h, plus ghosts j = -1, n_z + 1
-    z_lo: float  # top of the grid (z = -headroom), m
+    z_lo: float  # top of the grid (z = -headroom; grid_frame 'body': at the start), m
     dt: float  # time step, s (with soil_time_step: the shortest the run may take)
     steps_per_output: int  # (travel: the most, at max_velocity)
     n_out: int  # output samples
@@ -285,7 +293,10 @@ def _layout(config: SimConfig) -> Layout:
     else:
         n_r = int(round(config.container_radius / h))
     n_soil = int(round(config.soil_depth / h))
-    n_head = int(math.ceil(config.headroom / h - 1e-9))
+    headroom = config.headroom
+    if config.grid_frame == "body":  # the grid rises with the body through the soil
+        headroom += deepest_reach(config)[0]
+    n_head = int(math.ceil(headroom / h - 1e-9))
     z_lo = -n_head * h
     n_z = n_head + n_soil
     if config.dt is None:
@@ -321,6 +332,8 @@ def _layout(config: SimConfig) -> Layout:
                   n_steps=n_steps)
 
 
+#: ``SimConfig.grid_frame``: the grid fixed to the container, or moving with the body
+GRID_FRAMES = ("container", "body")
 #: velocities at which :func:`_travel_sampling` sizes a ``travel`` configuration's record
 _TRAVEL_GRID = 9
 #: a ``travel`` run steps in blocks of this many, each block past the test's end skipped at
@@ -535,6 +548,8 @@ def config_problems(config, velocity=None) -> list[str]:
             problems.extend(part.problems(*context))
     if not 0 < config.max_velocity <= hi:
         problems.append(f"max_velocity must lie in (0, {hi:g}] m/s (got {config.max_velocity:g})")
+    if config.grid_frame not in GRID_FRAMES:
+        problems.append(f"grid_frame must be one of {GRID_FRAMES} (got {config.grid_frame!r})")
     if not isinstance(config.contact, AbstractContact):
         problems.append(f"contact must be a jaxpen contact (ParticlePenalty(), NodeBandContact(), "
                         f"ParticleDetectedNodeContact()), got {config.contact!r}")

@@ -168,3 +168,52 @@ def test_a_float32_graded_step_stays_float32():
     after = jax.eval_shape(lambda s: step(cfg, dynamic, s), state)
     for leaf in jax.tree_util.tree_leaves((state, after)):
         assert leaf.dtype != jnp.float64
+
+
+def _short_flat(**kw):
+    kw = {"duration": 8e-6, **kw}
+    return jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=2 * R, soil_depth=0.02,
+                            headroom=0.004, max_velocity=300.0, **kw)
+
+
+def test_a_grid_moving_with_the_body_runs_as_the_fixed_grid():
+    """``grid_frame="body"``: the grid rises by the deepest reach, the soil's mass stays on it,
+    and the force with the default contact is the fixed grid's within a fifth of what one
+    refinement (4 to 6 cells/R) changes: the same equations in another frame of the grid."""
+    params = jaxpen.SandParams()
+    fixed = {c: jaxpen.simulate(_short_flat(cells_per_radius=c), params, 276.0).check()
+             for c in (4, 6)}
+    cfg = _short_flat(cells_per_radius=4, grid_frame="body")
+    lay, lay_fixed = layout(cfg), layout(_short_flat(cells_per_radius=4))
+    reach = jaxpen.config.deepest_reach(cfg)[0]
+    assert lay.n_z - lay_fixed.n_z == int(np.ceil((0.004 + reach) / lay.h - 1e-9)) - 4
+    moving = jaxpen.simulate(cfg, params, 276.0).check()
+    soil_mass = float(params.rho0) * np.pi * (2 * R) ** 2 * 0.02
+    np.testing.assert_allclose(np.asarray(moving.total_mass), soil_mass, rtol=1e-12)
+    mean = {c: float(jnp.mean(r.force)) for c, r in fixed.items()}
+    difference = abs(float(jnp.mean(moving.force)) - mean[4])
+    assert difference < 0.2 * abs(mean[6] - mean[4]), (difference, mean)
+
+
+def test_node_walls_on_the_moving_grid_differentiate():
+    """The face on a grid line held by node walls with the penalty
+    (``ParticlePenalty(node_walls=True)``): the gradient of the mean force in n (reverse mode)
+    against a central difference of one vmapped program."""
+    cfg = _short_flat(cells_per_radius=4, grid_frame="body",
+                      contact=jaxpen.ParticlePenalty(node_walls=True), duration=4e-6)
+    params = jaxpen.SandParams()
+
+    def mean_force(n):
+        return jnp.mean(jaxpen.simulate(cfg, params.replace(n=n), 276.0).force)
+
+    n0 = float(params.n)
+    step = 1e-4 * n0
+    values = np.asarray(jax.jit(jax.vmap(mean_force))(jnp.array([n0 - step, n0 + step])))
+    fd = (values[1] - values[0]) / (2 * step)
+    grad = float(jax.jit(jax.grad(mean_force))(n0))
+    assert np.isfinite(grad) and abs(grad / fd - 1) < 1e-3, (grad, fd)
+
+
+def test_an_unknown_grid_frame_is_refused_before_running():
+    with pytest.raises(ValueError, match="grid_frame must be one of"):
+        jaxpen.simulate(_short_flat(cells_per_radius=4, grid_frame="rod"), velocity=276.0)

@@ -225,12 +225,23 @@ class ParticlePenalty(AbstractContact):
     is Coulomb, regularised as the viscous force that stops the slip within one step and capped
     by the cone: ``f_t = -clip(m u_t / dt, -k_f f_n, k_f f_n)`` (finite gradients at zero
     slip).  The normal force is compressive only, so the soil detaches freely.
+    ``node_walls=True`` also holds the nodes on and inside the surface as
+    :class:`NodeBandContact` with no band does: with ``SimConfig(grid_frame="body")`` a flat
+    face and the cylinder lie on grid lines, and their nodes then act as walls, as the
+    container's do.
     """
 
     stiffness: float = eqx.field(static=True, default=1.0, converter=float)
     damping: float = eqx.field(static=True, default=1.0, converter=float)
     half_size: float = eqx.field(static=True, default=0.5, converter=float)
     follows_step: bool = eqx.field(static=True, default=False, converter=bool)
+    node_walls: bool = eqx.field(static=True, default=False, converter=bool)
+
+    def grid_velocity(self, body, v_r, v_z, active, node_r, node_z, touching, friction, h):
+        if not self.node_walls:
+            return None
+        return _node_constraint(body, v_r, v_z, lambda phi, n_z: active & (phi <= 0.0),
+                                node_r, node_z, friction)
 
     def particle_force(self, body, x, v, mass, rho, rho0, friction, dt, spacing, limit_step):
         gap, phi, n_r, n_z = _particle_gap(body, x, rho, rho0, spacing, 0.0, self.half_size)

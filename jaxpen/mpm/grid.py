@@ -12,7 +12,9 @@ are those of ``ξ``; the radius is a monotone map ``r(ξ)`` of three pieces:
 β is solved for (statically) so that the wall falls on a node at exactly ``container_radius``.
 The map is C¹ (the spacing is continuous), so the B-splines of ``ξ`` stay C¹ in ``r`` and
 their partition of unity holds exactly; the derivative in ``r`` is that in ``ξ`` over the
-spacing.  Grading in ``z`` needs the rod's frame, which this solver does not have.
+spacing.  Grading in ``z`` is not built: it needs the grid that moves with the body
+(``SimConfig(grid_frame="body")``), where the particles, flowing past the body, would all have to
+be sized for the finest cells.
 """
 
 from __future__ import annotations

@@ -107,10 +107,22 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     dtype = P.x.dtype
     node_r, node_z, fix_r, fix_z = _grid_constants(config, dtype)
     n_nodes = lay.rows * lay.cols
-
-    # --- contact, particle phase ------------------------------------------------------------
     drive = config.drive
     body = Body(config.nose, drive.position(state.drive), drive.velocity(state.drive))
+    bottom = lay.z_lo + lay.n_z * h  # the container's bottom, m
+    if config.grid_frame == "body":
+        # The grid moves with the body (its tip starts on a node at z = 0): the stencils are
+        # those of the particles' positions relative to it, the nodes' positions in the
+        # container's frame follow it, and the bottom, fixed in the soil, holds the nodes at or
+        # below it.
+        shift = body.tip
+        x_grid = P.x.at[:, 1].add(-shift)
+        node_z = node_z + shift
+        fix_z = node_z >= bottom - 1e-6 * h
+    else:
+        shift, x_grid = 0.0, P.x
+
+    # --- contact, particle phase ------------------------------------------------------------
     contact = config.contact
     spacing = h / config.particles_per_cell
     loads = contact.particle_force(body, P.x, P.v, P.mass, P.rho, params.rho0, dynamic.friction,
@@ -118,7 +130,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     touching = contact.particle_touching(body, P.x, P.rho, params.rho0, dt, spacing)
 
     # --- particle to grid ------------------------------------------------------------------
-    st = stencil(P.x, lay)
+    st = stencil(x_grid, lay)
     base = st["base"]
     outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731  (N, 3, 3)
     w = outer(st["wr"], st["wz"])
@@ -279,13 +291,15 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         C_new = P.C
     x_new = P.x + dt * v_pic
     r_max = lay.wall_radius
+    z_top = lay.z_lo + shift
+    z_bottom = bottom if config.grid_frame == "container" else jnp.minimum(bottom, bottom + shift)
     x_new = jnp.stack([jnp.clip(x_new[:, 0], 0.05 * lay.h_min / config.particles_per_cell, r_max),
-                       jnp.clip(x_new[:, 1], lay.z_lo, lay.z_lo + lay.n_z * h)], axis=-1)
+                       jnp.clip(x_new[:, 1], z_top, z_bottom)], axis=-1)
 
     # --- soil update -----------------------------------------------------------------------
     tr_d = L[:, 0, 0] + L[:, 1, 1] + hoop
     if config.volumetric == "cell":
-        tr_d = _cell_mean(tr_d, P.mass / P.rho, P.x, lay, st.get("xi"))
+        tr_d = _cell_mean(tr_d, P.mass / P.rho, x_grid, lay, st.get("xi"))
     rho = P.rho * jnp.exp(-dt * tr_d)
     # Materialise the inputs of the soil model: without the barrier XLA fuses (and recomputes)
     # the whole gather/reduction chain into each of the Bézier Newton iterations.
