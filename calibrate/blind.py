@@ -64,6 +64,7 @@ class BlindPrediction:
 def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], model: Model,
                      free: Sequence[str] | None = None, start: dict | None = None,
                      base: AbstractSoil | None = None, initial_jacobian=None,
+                     sensitivities_at_start: bool = False,
                      state_dir: str | None = None, resume: bool = False,
                      progress: bool = True, **fit_kwargs) -> BlindPrediction:
     """Fit ``model`` to the rows ``held_out`` rejects, then predict the rows it accepts.
@@ -82,13 +83,20 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
         initial_jacobian: a ``(len(tests), free)`` Jacobian in ``u`` of every row at ``start``
             (e.g. ``FitResult.jacobian_u`` of the fit of every row): Broyden's update starts
             from its kept rows; ``None``: as ``fit_kwargs`` say (``jacobian`` ...).
+        sensitivities_at_start: with ``initial_jacobian`` measured at ``start`` (``jacfwd``, or
+            the central differences of a stage with ``jacobian_at_answer``), the
+            predictions' sensitivities are its held-out rows, and the held-out tests run once,
+            at the answer; otherwise by central differences there, a standard error of each
+            constant wide (two more runs of them per constant).  The two differ by the
+            sensitivities' change between the two answers, for an error that is itself a
+            linearisation.
 
     Returns:
         A :class:`BlindPrediction`.
 
     Raises:
-        ValueError: no row held out, none left to fit, or ``model`` cannot predict a
-            held-out row.
+        ValueError: no row held out, none left to fit, ``model`` cannot predict a
+            held-out row, or ``sensitivities_at_start`` without a start and its Jacobian.
     """
     from .fit import _Evaluator, error_steps, fit
     from .space import ParameterSpace
@@ -102,6 +110,9 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
     cannot = [m.label() for m, ok in zip(held, model.supported(held)) if not ok]
     if cannot:
         raise ValueError(f"model '{model.name}' cannot predict the held-out rows {cannot}")
+    if sensitivities_at_start and (initial_jacobian is None or start is None):
+        raise ValueError("sensitivities_at_start needs the start and its initial_jacobian "
+                         "(the fit of every row's answer and Jacobian there)")
     if initial_jacobian is not None:
         J0 = np.asarray(initial_jacobian, dtype=float)
         if J0.shape[0] != len(tests):
@@ -113,12 +124,22 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
     base = SandParams() if base is None else base
     space = ParameterSpace(result.free, base, fit_kwargs.get("bounds"))
     u = np.asarray(result.u, dtype=float)
-    if progress:
-        print(f"predicting {len(held)} held-out rows at the answer ({2 * len(u)} more runs of "
-              "them for their sensitivities)", flush=True)
-    # (central differences a standard error of each constant wide, from the fit's Jacobian)
-    r, J = _Evaluator(held, model, space).residuals_and_difference_jacobian(
-        u, error_steps(result.jacobian_u), central=True)
+    evaluator = _Evaluator(held, model, space)
+    if sensitivities_at_start:
+        if progress:
+            print(f"predicting {len(held)} held-out rows at the answer (their sensitivities "
+                  "from the fit of every row, at its answer)", flush=True)
+        r = evaluator.residuals(u)
+        J = J0[mask]
+        u_sensitivities = space.to_unconstrained(start)
+    else:
+        if progress:
+            print(f"predicting {len(held)} held-out rows at the answer ({2 * len(u)} more runs "
+                  "of them for their sensitivities)", flush=True)
+        # (central differences a standard error of each constant wide, from the fit's Jacobian)
+        r, J = evaluator.residuals_and_difference_jacobian(
+            u, error_steps(result.jacobian_u), central=True)
+        u_sensitivities = u
     unc = held.uncertainties
     predicted = held.values - r * unc
     # the covariance the fit reports (its standard errors and correlations, physical units;
@@ -126,7 +147,7 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
     nan = lambda x: np.nan if x is None else x  # noqa: E731
     s = np.array([nan(result.stderr[n]) for n in result.free])
     cov = np.array([[nan(c) for c in row] for row in result.correlation]) * np.outer(s, s)
-    dpred_dx = -J * unc[:, None] / space.dx_du(u)[None, :]
+    dpred_dx = -J * unc[:, None] / space.dx_du(u_sensitivities)[None, :]
     stderr = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", dpred_dx, cov, dpred_dx), 0.0))
     return BlindPrediction(fit=result, rows=held.rows, predicted=predicted,
                            predicted_stderr=stderr, deviation=r)

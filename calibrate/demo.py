@@ -179,7 +179,8 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
               "the answer above, then predicting them", flush=True)
         blind = calibrate.predict_held_out(
             tests, lambda m: m.nose == BLIND_NOSE, model, free=MPM_FREE, start=final.params,
-            base=true_params, initial_jacobian=final.jacobian_u, refresh_jacobian=True,
+            base=true_params, initial_jacobian=final.jacobian_u,
+            sensitivities_at_start=final.jacobian_kind != "broyden", refresh_jacobian=True,
             max_iter=BLIND_BUDGET,
             state_dir=os.path.join(a.out, "blind"), resume=a.resume,
             progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6,

@@ -791,5 +791,14 @@ def test_a_blind_prediction_fits_without_the_held_out_rows_and_propagates_the_co
     assert again.fit.jacobian_kind == "broyden"
     for n in ("A", "alpha"):
         assert again.fit.params[n] == pytest.approx(fitted.params[n], rel=1e-6)
+    # the held-out rows' sensitivities from that Jacobian at the full answer: one run of them
+    reused = calibrate.predict_held_out(noisy, last, Discretised(8), free=("A", "alpha"),
+                                        start=full.params, initial_jacobian=full.jacobian_u,
+                                        sensitivities_at_start=True, progress=False,
+                                        ftol=1e-14, xtol=1e-12)
+    assert reused.predicted[0] == pytest.approx(again.predicted[0], rel=1e-9)
+    assert reused.predicted_stderr[0] == pytest.approx(again.predicted_stderr[0], rel=0.05)
+    with pytest.raises(ValueError, match="sensitivities_at_start needs"):
+        calibrate.predict_held_out(noisy, last, Discretised(8), sensitivities_at_start=True)
     with pytest.raises(ValueError, match="hold out some rows"):
         calibrate.predict_held_out(noisy, lambda m: True, Discretised(8))
