@@ -5,7 +5,9 @@ reproduces the data it was tuned on predicts nothing.  :func:`predict_held_out` 
 the other rows (:func:`calibrate.fit`), runs it at the answer for the held-out ones, and
 propagates the constants' covariance (the fit's reported standard errors and correlations) to
 each prediction through central differences of the model at the answer, a standard error of
-each constant wide (two more runs of the held-out tests per constant).  SI units throughout.
+each constant wide (two more runs of the held-out tests per constant), or through the held-out
+rows of a Jacobian already measured at the start, the answer of a fit of every row
+(``sensitivities_at_start``, the demo's: one run of them).  SI units throughout.
 """
 
 from __future__ import annotations
