@@ -294,12 +294,13 @@ def piston_history(args):
 
 def step_study(args):
     """Each force against the time step (cfl) at each resolution."""
-    keys = ["flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston"]
     out = {}
     for c in args.resolutions:
         rows = {}
         for cfl in args.cfls:
-            rows[cfl], cost = measure(c, {**_options(args), "cfl": cfl})
+            rows[cfl], cost = measure(c, {**_options(args), "cfl": cfl}, args.cases)
+            keys = [k for k in ("flat_qs", "flat_peak", "hemi_qs", "cone_cx", "piston")
+                    if k in rows[cfl]]  # (the --cases run)
             cpu = sum(v[2] for v in cost.values())
             print(f"{c} cells/R cfl {cfl:g}: " + ", ".join(f"{k} {rows[cfl][k]:.4g}" for k in keys)
                   + f"  (run CPU {cpu:.1f} s)", flush=True)

@@ -186,7 +186,8 @@ def test_a_grid_moving_with_the_body_runs_as_the_fixed_grid():
     cfg = _short_flat(cells_per_radius=4, grid_frame="body")
     lay, lay_fixed = layout(cfg), layout(_short_flat(cells_per_radius=4))
     reach = jaxpen.config.deepest_reach(cfg)[0]
-    assert lay.n_z - lay_fixed.n_z == int(np.ceil((0.004 + reach) / lay.h - 1e-9)) - 4
+    head = lambda room: int(np.ceil(room / lay.h - 1e-9))  # noqa: E731  (cells above z = 0)
+    assert lay.n_z - lay_fixed.n_z == head(0.004 + reach) - head(0.004)
     moving = jaxpen.simulate(cfg, params, 276.0).check()
     soil_mass = float(params.rho0) * np.pi * (2 * R) ** 2 * 0.02
     np.testing.assert_allclose(np.asarray(moving.total_mass), soil_mass, rtol=1e-12)

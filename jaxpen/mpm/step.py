@@ -84,6 +84,12 @@ def _box_sum(a, rows, cols):
     return out.reshape(a.shape)
 
 
+def _at_the_bottom(node_z, lay):
+    """The nodes at or below the container's bottom (``node_z``: their depths, m, in the
+    container's frame), which the slip bottom holds axially."""
+    return node_z >= lay.z_lo + lay.n_z * lay.h - 1e-6 * lay.h
+
+
 def _grid_constants(config: SimConfig, dtype):
     lay = layout(config)
     i = np.arange(lay.rows)[:, None]
@@ -91,7 +97,7 @@ def _grid_constants(config: SimConfig, dtype):
     r = np.broadcast_to(lay.node_radius(i.astype(float)), (lay.rows, lay.cols)).ravel()
     z = np.broadcast_to(lay.z_lo + (c - 1) * lay.h, (lay.rows, lay.cols)).ravel()
     fix_r = np.broadcast_to((i == 0) | (i >= lay.n_r), (lay.rows, lay.cols)).ravel()
-    fix_z = np.broadcast_to(c - 1 >= lay.n_z, (lay.rows, lay.cols)).ravel()
+    fix_z = _at_the_bottom(z, lay)
     return (jnp.asarray(r, dtype), jnp.asarray(z, dtype), jnp.asarray(fix_r), jnp.asarray(fix_z))
 
 
@@ -118,7 +124,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
         shift = body.tip
         x_grid = P.x.at[:, 1].add(-shift)
         node_z = node_z + shift
-        fix_z = node_z >= bottom - 1e-6 * h
+        fix_z = _at_the_bottom(node_z, lay)
     else:
         shift, x_grid = 0.0, P.x
 
