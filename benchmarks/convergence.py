@@ -11,7 +11,8 @@ Series (float64, constant velocity, ``jaxpen.signals`` defaults, R = 10 mm):
 
 For each series and resolution (cells per radius): the value, its error against the Richardson
 value of the series (from the three finest resolutions, observed order solved exactly for the
-non-uniform ratios), the observed order, and the cost (compile and run wall/CPU seconds).  The
+non-uniform ratios) with Roache's grid convergence index of the finest run as its uncertainty,
+the observed order, and the cost (compile and run wall/CPU seconds).  The
 flat run also reports the largest 1 µs output sample over the exact uniaxial force σ·S and the
 early history (first 10 µs).
 
@@ -48,7 +49,7 @@ import numpy as np  # noqa: E402
 
 import jaxpen  # noqa: E402
 from jaxpen import analytic, problems, signals  # noqa: E402
-from jaxpen.convergence import observed_order, richardson  # noqa: E402
+from jaxpen.convergence import grid_convergence_index, observed_order, richardson  # noqa: E402
 from jaxpen.bodies import rounded_flat_nose  # noqa: E402
 from jaxpen.simulation import _simulate  # noqa: E402
 from calibrate import richardson_weight  # noqa: E402
@@ -379,7 +380,7 @@ def render(rows, costs, contact):
     pair = (6, 8) if 6 in rows and 8 in rows else None
     head = " | ".join(f"{c} cells/R" for c in cells)
     extra = " | 6 & 8 extrapolated (p = 1)" if pair else ""
-    print(f"| case | {head} | observed order | Richardson{extra} |")
+    print(f"| case | {head} | observed order | Richardson ± GCI{extra} |")
     print("|---" * (len(cells) + 3 + bool(pair)) + "|")
     summary = {}
     for key, label in SERIES:
@@ -390,7 +391,8 @@ def render(rows, costs, contact):
         p, fstar = (observed_order(cells=cells, values=vals) if len(cells) >= 3
                     else (float("nan"), float("nan")))
         note = ""
-        if len(cells) >= 2 and not 0.5 <= p <= 3.0:
+        observed = 0.5 <= p <= 3.0
+        if len(cells) >= 2 and not observed:
             # No asymptotic range in the three finest (or noise dominates their differences):
             # extrapolate the two finest at first order, the solver's order elsewhere.
             note = (f" (3-point order {p:.2f}: p = 1 assumed)" if len(cells) >= 3
@@ -401,8 +403,13 @@ def render(rows, costs, contact):
         for v in vals:
             err = (v / fstar - 1) * 100 if np.isfinite(fstar) else float("nan")
             txt.append(f"{v:.3g} ({err:+.0f}%)")
-        line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g}{note}"
-        summary[key] = dict(values=vals, order=p, richardson=fstar)
+        # the limit's stated uncertainty: Roache's GCI of the finest run (two series converge
+        # to one limit where theirs lie within their GCIs combined)
+        gci = (grid_convergence_index(vals[-2], vals[-1], (cells[-2], cells[-1]),
+                                      p if observed else 1.0, observed)
+               if len(cells) >= 2 else float("nan"))
+        line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g} ± {gci:.2g}{note}"
+        summary[key] = dict(values=vals, order=p, richardson=fstar, gci=gci)
         if pair:
             ext = richardson(rows[6][key], rows[8][key], pair)
             line += f" | {ext:.3g} ({(ext / fstar - 1) * 100:+.1f}%)"
@@ -433,6 +440,25 @@ def render(rows, costs, contact):
     summary["cost"] = {str(c): costs[c] for c in cells}
     summary["rows"] = {str(c): rows[c] for c in cells}
     return summary
+
+
+def merge_saved(paths):
+    """The rows and costs of several ``--json`` files merged by resolution, the later file's
+    value where two hold the same series; refuses files of different configurations."""
+    rows, costs, labels = {}, {}, set()
+    for path in paths:
+        with open(path) as fh:
+            saved = json.load(fh)
+        labels.add(saved.get("label"))
+        for c, v in saved["rows"].items():
+            rows.setdefault(int(c), {}).update(v)
+        for c, v in saved["cost"].items():
+            costs.setdefault(int(c), {}).update(v)
+    if len(labels) > 1:
+        raise SystemExit(f"--table: these runs are of different configurations {sorted(map(str, labels))}"
+                         "; merge only one configuration's runs")
+    print(f"{', '.join(paths)}: {labels.pop()}")
+    return rows, costs
 
 
 def budget(args):
@@ -516,13 +542,12 @@ def main():
     ap.add_argument("--piston-history", action="store_true",
                     help="the wide piston's face stress against time at each resolution")
     ap.add_argument("--json", help="write the numbers to this file")
-    ap.add_argument("--table", metavar="JSON", help="re-print the table of an earlier --json run")
+    ap.add_argument("--table", metavar="JSON[,JSON...]",
+                    help="re-print the table of earlier --json runs, their rows merged by "
+                         "resolution (one configuration's series run in parts)")
     args = ap.parse_args()
     if args.table:
-        with open(args.table) as fh:
-            saved = json.load(fh)
-        render({int(c): v for c, v in saved["rows"].items()},
-               {int(c): v for c, v in saved["cost"].items()}, args.contact)
+        render(*merge_saved(args.table.split(",")), args.contact)
         return
     print(f"jaxpen convergence study, {time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)

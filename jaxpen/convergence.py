@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["richardson", "observed_order"]
+__all__ = ["richardson", "observed_order", "grid_convergence_index"]
 
 
 def richardson(coarse, fine, cells: tuple[float, float], order: float = 1.0):
@@ -84,3 +84,37 @@ def observed_order(values, cells, bracket=(0.05, 6.0)) -> tuple[float, float]:
     p = 0.5 * (lo + hi)
     C = d2 / (h[1] ** p - h[2] ** p)
     return float(p), float(f[2] - C * h[2] ** p)
+
+
+#: Roache's safety factors of the grid convergence index: three runs and an observed order,
+#: or two runs and an assumed one
+GCI_SAFETY_OBSERVED, GCI_SAFETY_ASSUMED = 1.25, 3.0
+
+
+def grid_convergence_index(coarse, fine, cells: tuple[float, float], order: float,
+                           observed: bool = True):
+    """Roache's grid convergence index of the finer run, in the quantity's own unit.
+
+    ``GCI = Fs |F_fine - F_coarse| / (r^p - 1)``, ``r = cells[1] / cells[0]``: the distance of
+    the finer run from its Richardson limit at order ``p``, times the safety factor ``Fs``
+    (:data:`GCI_SAFETY_OBSERVED`, 1.25, where ``p`` is the order the three finest runs give;
+    :data:`GCI_SAFETY_ASSUMED`, 3, where it is assumed).  It is the uncertainty this module's
+    studies state for a limit, so that two series' limits agree when they lie within their
+    GCIs combined.
+
+    Args:
+        coarse, fine: the quantity at ``cells[0]`` and ``cells[1]`` cells per radius.
+        cells: the two resolutions, cells per radius, increasing.
+        order: the order of convergence p (> 0).
+        observed: whether ``order`` was observed (three runs) or assumed.
+
+    Returns:
+        The index, same unit and shape as the inputs, >= 0.
+    """
+    c0, c1 = float(cells[0]), float(cells[1])
+    if not c1 > c0 > 0:
+        raise ValueError(f"cells must be two increasing positive resolutions (got {cells!r})")
+    if not float(order) > 0:
+        raise ValueError(f"order = {order!r} must be > 0")
+    safety = GCI_SAFETY_OBSERVED if observed else GCI_SAFETY_ASSUMED
+    return safety * abs(fine - coarse) / ((c1 / c0) ** float(order) - 1.0)

@@ -48,15 +48,13 @@ from calibrate.data import Measurement, TestSet  # noqa: E402
 from calibrate.model import make_model  # noqa: E402
 import jaxpen  # noqa: E402
 from jaxpen import SandParams  # noqa: E402
-from jaxpen.convergence import observed_order, richardson  # noqa: E402
+from jaxpen.convergence import grid_convergence_index, observed_order, richardson  # noqa: E402
 
 from make_twin_data import MPM_TESTS, MPM_VELOCITIES, conditions  # noqa: E402
 
 RESOLUTIONS = (8, 12, 16)
 #: orders accepted as observed (outside: the row is not in its asymptotic range)
 ORDER_RANGE = (0.5, 4.0)
-#: Roache's safety factors of the grid convergence index: observed / assumed order
-SAFETY_OBSERVED, SAFETY_ASSUMED = 1.25, 3.0
 DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "calibrate", "data")
 
 
@@ -90,9 +88,7 @@ def extrapolate(values, cells):
     if not observed:
         p = 1.0
         limit = float(richardson(values[-2], values[-1], tuple(cells[-2:]), 1.0))
-    ratio = (cells[-1] / cells[-2]) ** p
-    safety = SAFETY_OBSERVED if observed else SAFETY_ASSUMED
-    gci = safety * abs(values[-1] - values[-2]) / (ratio - 1.0)
+    gci = grid_convergence_index(values[-2], values[-1], tuple(cells[-2:]), p, observed)
     return float(limit), float(p), observed, float(gci)
 
 

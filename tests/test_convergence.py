@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpen.convergence import observed_order, richardson
+from jaxpen.convergence import grid_convergence_index, observed_order, richardson
 
 
 @pytest.mark.parametrize("p", [0.7, 1.0, 2.0])
@@ -34,3 +34,18 @@ def test_richardson_is_exact_for_its_order_and_differentiable():
     np.testing.assert_allclose(richardson(*second, (6, 8), order=2), 50.0, rtol=1e-12)
     with pytest.raises(ValueError, match="increasing"):
         richardson(1.0, 2.0, (8, 6))
+
+
+def test_grid_convergence_index_is_the_safety_factor_times_the_finest_runs_distance_to_the_limit():
+    cells = (12, 16, 24)
+    values = [55.0 + 900.0 * (1.0 / c) ** 2.3 for c in cells]
+    p, limit = observed_order(values, cells)
+    gci = grid_convergence_index(values[1], values[2], cells[1:], p)
+    np.testing.assert_allclose(gci, 1.25 * (values[2] - limit), rtol=1e-9)
+    # an assumed order: the larger safety factor, whichever side the series comes from
+    falling = grid_convergence_index(values[2], values[1], cells[1:], 1.0, observed=False)
+    np.testing.assert_allclose(falling, 3.0 * abs(values[2] - values[1]) / 0.5, rtol=1e-12)
+    with pytest.raises(ValueError, match="increasing"):
+        grid_convergence_index(1.0, 2.0, (16, 12), 1.0)
+    with pytest.raises(ValueError, match="order"):
+        grid_convergence_index(1.0, 2.0, (12, 16), 0.0)
