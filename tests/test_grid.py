@@ -171,9 +171,9 @@ def test_a_float32_graded_step_stays_float32():
 
 
 def _short_flat(**kw):
-    kw = {"duration": 8e-6, **kw}
-    return jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=2 * R, soil_depth=0.02,
-                            headroom=0.004, max_velocity=300.0, **kw)
+    kw = {"duration": 8e-6, "soil_depth": 0.02, **kw}
+    return jaxpen.SimConfig(nose=jaxpen.FlatNose(R), container_radius=2 * R, headroom=0.004,
+                            max_velocity=300.0, **kw)
 
 
 def test_a_grid_moving_with_the_body_runs_as_the_fixed_grid():
@@ -218,3 +218,20 @@ def test_node_walls_on_the_moving_grid_differentiate():
 def test_an_unknown_grid_frame_is_refused_before_running():
     with pytest.raises(ValueError, match="grid_frame must be one of"):
         jaxpen.simulate(_short_flat(cells_per_radius=4, grid_frame="rod"), velocity=276.0)
+
+
+def test_a_moving_grid_refuses_a_soil_whose_own_step_would_outrun_it():
+    """With ``soil_time_step`` a soil slower than the bound steps longer and the body goes
+    deeper than the reach the moving grid's headroom was sized for, past its 4 cells of margin:
+    refused before running, naming the fix; the bound's own soil is not."""
+    params = jaxpen.SandParams()
+    c = jaxpen.analytic.max_wave_speed(300.0, params)
+    cfg = _short_flat(cells_per_radius=3, grid_frame="body", soil_time_step=True,
+                      wave_speed=3.0 * c, duration=20e-6, soil_depth=0.04)
+    with pytest.raises(ValueError, match="grid_frame='body'.*wave_speed closer"):
+        jaxpen.simulate(cfg, params, 276.0)
+    # (traced only: the checks run on the concrete constants before any compute, as above)
+    with pytest.raises(ValueError, match="grid_frame='body'"):
+        jax.eval_shape(lambda: jaxpen.simulate(cfg, params, 276.0))
+    jax.eval_shape(lambda: jaxpen.simulate(dataclasses.replace(cfg, wave_speed=1.0001 * c),
+                                           params, 276.0))
