@@ -247,28 +247,48 @@ for k in free:
 NOTEBOOKS["06_sensitivity"] = [
     new_markdown_cell("# 06 — Sensitivity: what each test constrains\n\n"
                       "Relative sensitivities θ ∂F/∂θ / F of the peak and quasi-steady forces to "
-                      "the six constants, against velocity, from `jax.jacfwd` through the MPM "
-                      "solver."),
+                      "the six constants, against velocity, from forward-mode differentiation "
+                      "through the MPM solver: one run per velocity carries the forces and their "
+                      "six tangents together (a `jax.jvp` vmapped over the unit tangents), in "
+                      "float64. The full figure is drawn at 6 cells per radius, not the other "
+                      "notebooks' 8: its eight runs with six tangents each take about half an "
+                      "hour there on a 2-core CPU, over an hour at 8."),
     new_code_cell(SIM_SETUP),
     new_code_cell("""\
+import functools
+import time
 import equinox as eqx
 names = ("M", "n", "A", "B", "G", "alpha")
 velocities = [150.0, 300.0] if SMOKE else [100.0, 200.0, 300.0, 400.0]
+CPR_SENSITIVITY = CPR if SMOKE else 6  # (the cost: see above)
 def forces(theta, v, cfg):
     q = eqx.tree_at(lambda p: [getattr(p, k) for k in names], params, list(theta))
     r = jaxpen.simulate(cfg, q, v)
     return jnp.stack([signals.peak_force(r), signals.quasi_steady_force(r)])
+
+@functools.partial(jax.jit, static_argnums=2)  # cfg: static configuration
+def value_and_jacobian(theta, v, cfg):
+    # the primal is not batched over the tangents, so the forces come with the Jacobian
+    F, J = jax.vmap(lambda t: jax.jvp(lambda x: forces(x, v, cfg), (theta,), (t,)),
+                    out_axes=(None, 1))(jnp.eye(theta.size, dtype=theta.dtype))
+    return F, J
+
 theta0 = jnp.array([float(getattr(params, k)) for k in names])
 fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
 for nose, style in (("flat", "-"), ("hemisphere", "--")):
-    cfg = problems.inverse_experiment(nose, cells_per_radius=CPR, duration=DURATION,
-                                      max_velocity=max(velocities))
+    cfg = problems.inverse_experiment(nose, cells_per_radius=CPR_SENSITIVITY,
+                                      duration=DURATION, max_velocity=max(velocities))
     rows = []
     for v in velocities:
-        F = forces(theta0, v, cfg)
-        J = jax.jacfwd(forces)(theta0, v, cfg)
+        t0 = time.perf_counter()
+        F, J = value_and_jacobian(theta0, jnp.asarray(v), cfg)
         rows.append(np.asarray(J * theta0[None, :] / F[:, None]))
+        print(f"{nose} {v:.0f} m/s: {time.perf_counter() - t0:.0f} s", flush=True)
     rows = np.array(rows)  # (velocity, quantity, constant)
+    for q, quantity in enumerate(("peak", "quasi-steady")):
+        for v, row in zip(velocities, rows[:, q]):
+            print(f"{nose:10s} {quantity:12s} {v:5.0f} m/s  "
+                  + "  ".join(f"{k} {x:+.2f}" for k, x in zip(names, row)))
     for i, k in enumerate(names):
         for q, ax in enumerate(axes):
             ax.plot(velocities, rows[:, q, i], style, color=f"C{i}", label=f"{k} ({nose})")
