@@ -455,8 +455,8 @@ def merge_saved(paths):
         for c, v in saved["cost"].items():
             costs.setdefault(int(c), {}).update(v)
     if len(labels) > 1:
-        raise SystemExit(f"--table: these runs are of different configurations {sorted(map(str, labels))}"
-                         "; merge only one configuration's runs")
+        raise SystemExit("--table: these runs are of different configurations "
+                         f"{sorted(map(str, labels))}; merge only one configuration's runs")
     print(f"{', '.join(paths)}: {labels.pop()}")
     return rows, costs
 

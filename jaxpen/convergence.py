@@ -1,13 +1,15 @@
-"""Resolution studies: Richardson extrapolation and the observed order of convergence.
+"""Resolution studies: Richardson extrapolation, the observed order of convergence and the grid
+convergence index.
 
 A resolved force ``F(h)`` of the MPM solver (grid spacing ``h = R / cells_per_radius``)
 behaves as ``F(h) = F* + C h^p + ...`` once the resolution is in its asymptotic range.  The
-penetration forces converge at first order (``p ≈ 1``, measured in
+penetration forces converge at about first order (``p ≈ 1``, measured in
 ``benchmarks/convergence.py``: the soil within about a cell of the body surface moves with it,
-which widens the body by O(h)), so two runs at coarse resolutions give a far better estimate of
+which widens the body by O(h); the flat nose's quasi-steady force at about second order past
+12 cells per radius), so two runs at coarse resolutions give a far better estimate of
 ``F*`` than one run at a fine one, at a fraction of its cost.
 
-Both functions are plain arithmetic on their inputs: they work on Python floats, NumPy arrays
+The functions are plain arithmetic on their inputs: they work on Python floats, NumPy arrays
 and JAX arrays alike, under ``jit``, ``vmap`` and ``grad`` (the extrapolated gradient is the
 extrapolation of the gradients).
 """
