@@ -165,16 +165,17 @@ def _time_step_problem(config, params) -> str | None:
                     f"{reach:g} m, past soil_depth {config.soil_depth:g} m: deepen the soil, "
                     "shorten the duration or set config.wave_speed closer to "
                     f"{c:.0f} m/s (jaxpen.analytic.max_wave_speed)")
-        sized, _ = deepest_reach(config)
-        if config.grid_frame == "body" and reach - 4 * config.h > sized * (1.0 + 1e-9):
-            # the moving grid reaches higher by the bound's reach alone (layout is static): a
-            # slower soil's longer steps would carry the grid's top past its 4 cells of margin
-            # and the configured headroom down toward the soil
-            return (f"with soil_time_step these soil constants take steps of {dt:.3g} s and the "
-                    f"body can reach {reach:g} m, past the {sized:g} m that the grid moving "
-                    "with it (grid_frame='body') is sized for: set config.wave_speed closer "
-                    f"to {c:.0f} m/s (jaxpen.analytic.max_wave_speed), give config.travel, or "
-                    "use grid_frame='container'")
+        # the moving grid reaches higher by the bound's reach alone (layout is static): a
+        # slower soil's longer steps would carry the grid's top past its 4 cells of margin
+        # and the configured headroom down toward the soil
+        if config.grid_frame == "body":
+            sized, _ = deepest_reach(config)
+            if reach - 4 * config.h > sized * (1.0 + 1e-9):
+                return (f"with soil_time_step these soil constants take steps of {dt:.3g} s and "
+                        f"the body can reach {reach:g} m, past the {sized:g} m that the grid "
+                        "moving with it (grid_frame='body') is sized for: set config.wave_speed "
+                        f"closer to {c:.0f} m/s (jaxpen.analytic.max_wave_speed), give "
+                        "config.travel, or use grid_frame='container'")
         return None
     if type(params) is SandParams and all(np.array_equal(values[f], defaults[f])
                                           for f in defaults):

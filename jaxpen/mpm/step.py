@@ -84,10 +84,15 @@ def _box_sum(a, rows, cols):
     return out.reshape(a.shape)
 
 
+def _container_bottom(lay):
+    """The container's bottom, m: the depth of the fixed grid's last node row."""
+    return lay.z_lo + lay.n_z * lay.h
+
+
 def _at_the_bottom(node_z, lay):
     """The nodes at or below the container's bottom (``node_z``: their depths, m, in the
     container's frame), which the slip bottom holds axially."""
-    return node_z >= lay.z_lo + lay.n_z * lay.h - 1e-6 * lay.h
+    return node_z >= _container_bottom(lay) - 1e-6 * lay.h
 
 
 def _grid_constants(config: SimConfig, dtype):
@@ -115,7 +120,7 @@ def step(config: SimConfig, dynamic: Dynamic, state: State) -> State:
     n_nodes = lay.rows * lay.cols
     drive = config.drive
     body = Body(config.nose, drive.position(state.drive), drive.velocity(state.drive))
-    bottom = lay.z_lo + lay.n_z * h  # the container's bottom, m
+    bottom = _container_bottom(lay)
     if config.grid_frame == "body":
         # The grid moves with the body (its tip starts on a node at z = 0): the stencils are
         # those of the particles' positions relative to it, the nodes' positions in the
