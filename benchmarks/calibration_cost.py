@@ -22,6 +22,10 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
         --data calibrate/data/twin_fmpm.csv
     .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7 --target inf \
         --data calibrate/data/continuum_twin.csv
+    .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7,10 --target inf \
+        --data calibrate/data/continuum_twin.csv
+    .venv/bin/python benchmarks/calibration_cost.py --truth-chi2 4,7,10,14,20 --target inf \
+        --data calibrate/data/continuum_twin.csv --noses hemisphere
     .venv/bin/python benchmarks/calibration_cost.py --workers 1,2 \
         --data calibrate/data/continuum_twin.csv
 
@@ -102,10 +106,14 @@ def main():
                          "velocity its own run; 2.1: one batch per nose)")
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--data", default=calibrate.data_path("twin.csv"))
-    ap.add_argument("--truth-chi2", metavar="N1,N2",
+    ap.add_argument("--truth-chi2", metavar="N1,N2[,N3...]",
                     help="only the χ² of the data at the true constants (the paper's sand): each "
-                         "resolution alone and the pair extrapolated to --target at orders 1 "
-                         "and 2, as the demo's working model")
+                         "resolution alone and each consecutive pair extrapolated to --target at "
+                         "orders 1 and 2 (the first pair: the demo's working model); with three "
+                         "or more, also the three finest at their observed order, row by row, "
+                         "and a table of every row")
+    ap.add_argument("--noses", metavar="NOSE,...",
+                    help="--truth-chi2 on these noses' rows alone (e.g. hemisphere)")
     ap.add_argument("--target", default="16",
                     help="--truth-chi2: cells per radius the pair is extrapolated to, or inf "
                          "(the continuum: continuum_twin.csv); default 16, twin.csv's")
@@ -128,6 +136,8 @@ def main():
         overrides = ({"transfer": jaxpen.SimConfig().transfer,
                       "radial_grading": jaxpen.RadialGrading()} if a.default_transfer else {})
         target = None if a.target == "inf" else float(a.target)
+        if a.noses:
+            tests = tests.select([m.nose in a.noses.split(",") for m in tests])
         return truth_chi2(tests, tuple(int(c) for c in a.truth_chi2.split(",")), overrides,
                           target)
     params = jaxpen.SandParams()
@@ -164,35 +174,91 @@ def main():
             _identify(tests, model, key, params)
 
 
-def truth_chi2(tests, pair, overrides=None, target=16.0):
-    """χ² = Σ ((data − model) / uncertainty)² at the true constants, for each resolution of the
-    pair alone and for the pair extrapolated to ``target`` cells per radius (``None``: the
-    continuum) at orders 1 and 2 (the demo's working model at its assumed order and at the
-    alternative)."""
+def truth_chi2(tests, resolutions, overrides=None, target=16.0):
+    """χ² = Σ ((data − model) / uncertainty)² at the true constants, for each resolution alone
+    and for each consecutive pair extrapolated to ``target`` cells per radius (``None``: the
+    continuum) at orders 1 and 2 (the first pair at 2: the demo's working model).
+
+    With three resolutions or more it also extrapolates the three finest row by row at the
+    order they show (:func:`jaxpen.convergence.observed_order`; rows whose three values are not
+    monotone keep the finest pair at order 2), and prints every row: the data, the
+    noise-free limit behind them where the data come with a table of runs
+    (``continuum_twin_runs.csv``: what the data would be without their noise), and the model
+    at each resolution and extrapolated, each as its distance from that limit."""
+    from jaxpen.convergence import observed_order
     truth = jaxpen.SandParams()
     print(f"χ² of {len(tests)} rows of {os.path.basename(tests.path or 'data')} at the truth, "
           f"load average {os.getloadavg()[0]:.2f}")
-    preds = {}
-    for c in pair:
+    preds, runs = {}, {}
+    for c in resolutions:
         model = calibrate.MPMModel(resolution=c, dtype="float32", **(overrides or {}))
         t = time.perf_counter()
-        preds[f"mpm{c}"] = np.asarray(model.predictor(tests, model.static_key(tests, truth))(truth))
+        runs[c] = np.asarray(model.predictor(tests, model.static_key(tests, truth))(truth))
+        preds[f"mpm{c}"] = runs[c]
         print(f"  mpm{c}: {time.perf_counter() - t:.0f} s", flush=True)
-    coarse, fine = (preds[f"mpm{c}"] for c in pair)
-    for order in (1.0, 2.0):
-        w = calibrate.richardson_weight(pair[0], pair[1], order, target)
-        name = f"{pair[0]},{pair[1]} to {'inf' if target is None else f'{target:g}'}, " \
-            f"order {order:g}"
-        preds[name] = fine + w * (fine - coarse)
+    to = "inf" if target is None else f"{target:g}"
+    for n1, n2 in zip(resolutions, resolutions[1:]):
+        coarse, fine = runs[n1], runs[n2]
+        for order in (1.0, 2.0):
+            w = calibrate.richardson_weight(n1, n2, order, target)
+            preds[f"{n1},{n2} to {to}, order {order:g}"] = fine + w * (fine - coarse)
+    orders = None
+    if len(resolutions) >= 3 and target is None:
+        three = resolutions[-3:]
+        fits = [observed_order([runs[c][i] for c in three], three) for i in range(len(tests))]
+        orders = np.array([p for p, _ in fits])
+        fallback = preds[f"{three[1]},{three[2]} to {to}, order 2"]
+        preds[f"{','.join(map(str, three))} observed"] = np.where(
+            np.isfinite(orders), [lim for _, lim in fits], fallback)
     for name, pred in preds.items():
         r = (tests.values - pred) / tests.uncertainties
         by_nose = {}
         for m, x in zip(tests, r):
             by_nose[m.nose] = by_nose.get(m.nose, 0.0) + float(x) ** 2
-        print(f"  {name:>22}: χ² {float(r @ r):7.1f} ({float(r @ r) / len(r):.2f} per row; "
+        print(f"  {name:>24}: χ² {float(r @ r):7.1f} ({float(r @ r) / len(r):.2f} per row; "
               + ", ".join(f"{k} {v:.1f}" for k, v in by_nose.items())
-              + f"; largest |r| {np.max(np.abs(r)):.1f}, "
-              f"{tests.rows[int(np.argmax(np.abs(r)))].label()})", flush=True)
+              + f"; mean (model − data) / unc. {float(-r.mean()):+.2f}; largest |r| "
+              f"{np.max(np.abs(r)):.1f}, {tests.rows[int(np.argmax(np.abs(r)))].label()})",
+              flush=True)
+    if orders is not None:
+        _truth_rows(tests, resolutions, runs, preds, orders)
+
+
+def _noise_free_limits(tests):
+    """``{row label: (limit, grid convergence index)}`` from the data's table of runs
+    (``<data>_runs.csv`` beside it, as :mod:`scripts.make_continuum_twin` writes), or ``{}``."""
+    import csv
+    path = (tests.path or "").replace(".csv", "_runs.csv")
+    if not tests.path or not os.path.exists(path):
+        return {}
+    with open(path) as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    out = {}
+    for r in rows:
+        angle = float(r["half_angle_deg"]) if r["half_angle_deg"] else 0.0
+        out[(r["nose"], angle, float(r["velocity"]), r["quantity"])] = (float(r["limit"]),
+                                                                        float(r["gci"]))
+    return out
+
+
+def _truth_rows(tests, resolutions, runs, preds, orders):
+    limits = _noise_free_limits(tests)
+    three = resolutions[-3:]
+    observed = preds[f"{','.join(map(str, three))} observed"]
+    working = preds[f"{resolutions[0]},{resolutions[1]} to inf, order 2"]
+    print("\n  every row: the data; the noise-free limit behind them and its GCI (where the data "
+          "have a table of runs); the model at each resolution, the first pair at order 2 and "
+          "the three finest at their observed order p, each as (model / limit − 1) %")
+    head = " ".join(f"{c:>6}" for c in resolutions)
+    print(f"  {'row':>36} {'data':>9} {'limit':>9} {'GCI':>6} {head} {'pair o2':>7} "
+          f"{'p':>5} {'obs.':>6}")
+    for i, m in enumerate(tests):
+        key = (m.nose, float(m.half_angle_deg or 0.0), float(m.velocity), m.quantity)
+        lim, gci = limits.get(key, (float("nan"), float("nan")))
+        rel = lambda x: 100.0 * (x / lim - 1.0)  # noqa: E731
+        cols = " ".join(f"{rel(runs[c][i]):+6.1f}" for c in resolutions)
+        print(f"  {m.label():>36} {m.value:9.4g} {lim:9.4g} {100 * gci / lim:5.1f}% {cols} "
+              f"{rel(working[i]):+7.1f} {orders[i]:5.2f} {rel(observed[i]):+6.1f}")
 
 
 def compile_cost(tests, resolutions):
