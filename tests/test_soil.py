@@ -149,21 +149,27 @@ def _functions():
     }
 
 
-@pytest.mark.parametrize("name", CONSTANTS)
 @pytest.mark.parametrize("fname", list(_functions()))
-def test_gradients_match_finite_differences(fname, name):
+def test_gradients_match_finite_differences(fname):
+    """Forward mode (the Jacobian in the six calibrated constants) and reverse mode (the
+    gradient of the outputs' sum) against central differences, constant by constant; one
+    jitted program per mode serves all six (eagerly, every constant re-traced its own)."""
     f = _functions()[fname]
-    x0 = float(getattr(P, name))
+    x0 = jnp.array([float(getattr(P, name)) for name in CONSTANTS])
 
     def g(x):
-        return f(with_field(P, name, x))
+        return f(P.replace(**dict(zip(CONSTANTS, x))))
 
-    _, tangent = jax.jvp(g, (jnp.asarray(x0),), (jnp.asarray(1.0),))
-    fd = central_difference(g, x0, rel_step=1e-6)
-    scale = max(float(np.max(np.abs(fd))), 1e-300)
-    np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-6 * scale)
-    rev = jax.grad(lambda x: jnp.sum(g(x)))(jnp.asarray(x0))
-    np.testing.assert_allclose(rev, np.sum(fd), rtol=1e-6, atol=1e-6 * scale)
+    value = jax.jit(g)
+    forward = np.asarray(jax.jit(jax.jacfwd(g))(x0))  # (outputs, constants)
+    reverse = np.asarray(jax.jit(jax.grad(lambda x: jnp.sum(g(x))))(x0))
+    for i, name in enumerate(CONSTANTS):
+        fd = central_difference(lambda v: value(x0.at[i].set(v)), float(x0[i]), rel_step=1e-6)
+        scale = max(float(np.max(np.abs(fd))), 1e-300)
+        np.testing.assert_allclose(forward[..., i], fd, rtol=1e-6, atol=1e-6 * scale,
+                                   err_msg=name)
+        np.testing.assert_allclose(reverse[i], np.sum(fd), rtol=1e-6, atol=1e-6 * scale,
+                                   err_msg=name)
 
 
 def test_gradients_finite_at_stress_free_state():
