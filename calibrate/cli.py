@@ -517,7 +517,7 @@ def _fit(args, compilations) -> int:
         return 130
     except (StateMismatch, FileNotFoundError) as e:
         return _fail([str(e)])
-    except ValueError as e:
+    except (ValueError, FloatingPointError) as e:  # (the latter: a non-finite jacfwd)
         return _fail(str(e).splitlines())
     if result.skipped:
         print(f"note: model '{model.name}' cannot predict {len(result.skipped)} row(s); "

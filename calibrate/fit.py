@@ -149,6 +149,18 @@ class _Evaluator:
             return self._last[1], self._last[2]
         (_, _, _, jac_jit), u = self._functions(u_np)
         r, J = (np.asarray(a) for a in jac_jit(u))
+        bad = np.isfinite(r) & ~np.all(np.isfinite(J), axis=1)
+        if bad.any():
+            # a step along a NaN row is NaN: say so here, not as a failed step later
+            names = [n for n, ok in zip(self.space.free, np.all(np.isfinite(J[bad]), axis=0))
+                     if not ok]
+            raise FloatingPointError(
+                "the Jacobian by jacfwd is not finite where the forces are (tests "
+                + "; ".join(self.tests.rows[i].label() for i in np.flatnonzero(bad))
+                + f"; constants {', '.join(names)}): the forward-mode tangents overflowed or "
+                "met an undefined derivative, as float32 runs can (docs/performance.md, "
+                "'Precision'); run the model in float64 (dtype='float64', --dtype float64), "
+                "or take the Jacobian by differences (jacobian='difference')")
         self._last = (u_np.copy(), r, J)
         return r, J
 
@@ -259,6 +271,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
     Raises:
         ValueError: bad options, no row the model can predict, an unusable or unstable start.
         StateMismatch, StateFileError, FileNotFoundError: ``resume`` without a matching state.
+        FloatingPointError: a ``jacfwd`` Jacobian that is not finite where the forces are
+            (float32 tangents can overflow), naming the tests, the constants and the fix.
     """
     t_start = time.perf_counter()
     model = make_model(model) if isinstance(model, str) else model

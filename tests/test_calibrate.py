@@ -112,6 +112,29 @@ def test_fit_jacobian_equals_central_differences():
     _assert_jacobian_is_central_differences(toy_tests(), ToyModel(), calibrate.DEFAULT_FREE)
 
 
+class NaNTangentModel(ToyModel):
+    """The toy, whose fastest test has a finite force with NaN tangents (0 × the derivative of
+    a square root at 0, along every constant), as float32 forward tangents can come out."""
+
+    name = "toy-nan-tangent"
+
+    def _group_predictor(self, config, quantities, velocities):
+        toy = super()._group_predictor(config, quantities, velocities)
+        v = jnp.asarray(velocities)
+        return lambda p: toy(p) + jnp.where(v == v.max(), 0.0 * jnp.sqrt(p.A - p.A), 0.0)
+
+
+def test_a_jacobian_with_non_finite_tangents_is_refused_naming_tests_and_the_fix():
+    tests = toy_tests(velocities=(100.0, 300.0, 500.0))
+    with pytest.raises(FloatingPointError, match=r"tests flat 500 m/s peak_force; constants n, A\).*float64"):
+        calibrate.fit(tests, NaNTangentModel(), free=("n", "A"), progress=False, max_iter=2,
+                      jacobian="exact")
+    # the same model by differences: its forces are finite, and so is the fit
+    r = calibrate.fit(tests, NaNTangentModel(), free=("n", "A"), progress=False, max_iter=2,
+                      jacobian="difference")
+    assert np.all(np.isfinite(list(r.params.values())))
+
+
 def test_steps_out_of_the_usable_soils_are_refused_without_an_iteration():
     """Data a fifth as strong as the toy's sand want a Hugoniot so soft (A alone free) that the
     loading curve stops being monotone: the LM refuses each trial past that edge before
