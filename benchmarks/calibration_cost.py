@@ -225,8 +225,9 @@ def truth_chi2(tests, resolutions, overrides=None, target=16.0):
 
 
 def _noise_free_limits(tests):
-    """``{row label: (limit, grid convergence index)}`` from the data's table of runs
-    (``<data>_runs.csv`` beside it, as :mod:`scripts.make_continuum_twin` writes), or ``{}``."""
+    """``{(nose, half angle, velocity, quantity): (limit, grid convergence index)}`` from the
+    data's table of runs (``<data>_runs.csv`` beside it, as ``scripts/make_continuum_twin.py``
+    writes it), or ``{}`` without one."""
     import csv
     path = (tests.path or "").replace(".csv", "_runs.csv")
     if not tests.path or not os.path.exists(path):

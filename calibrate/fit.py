@@ -160,7 +160,8 @@ class _Evaluator:
                 + f"; constants {', '.join(names)}): the forward-mode tangents overflowed or "
                 "met an undefined derivative, as float32 runs can (docs/performance.md, "
                 "'Precision'); run the model in float64 (dtype='float64', --dtype float64), "
-                "or take the Jacobian by differences (jacobian='difference')")
+                "or take the Levenberg-Marquardt Jacobian by differences "
+                "(jacobian='difference', --jacobian difference)")
         self._last = (u_np.copy(), r, J)
         return r, J
 
