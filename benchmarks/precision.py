@@ -8,21 +8,18 @@ The study behind docs/performance.md, "Precision", in two parts:
   snapshot at the end of every output interval) as a multiple of the piston shock's stress
   at the run's velocity (:func:`jaxpen.reference.analytic.piston_shock`, the face's 1D
   state).  The default cases are the flat nose at 400 m/s with every default at 8 cells per
-  radius, where float32 leaves float64, and two neighbours where it does not (6 cells per
-  radius; APIC at 8).
+  radius, where float32 left float64 by 10 % until the stencil's node index and weights were
+  made to agree (:func:`jaxpen.mpm.shapes._weights`), and two neighbours where it never did
+  (6 cells per radius; APIC at 8).
 * ``pressure``: the same largest particle pressure in float64 runs that nothing is wrong
   with: each nose at 4, 6 and 8 cells per radius and 200 and 400 m/s, and at 6 cells per
   radius and 400 m/s with APIC, ``FMPM(1)`` and cfl 0.1.  It says whether a bound on the
   particles' pressure could flag the float32 case without flagging these.
-* ``stepwise``: the float32 case stepped by a loop of one jitted step (``jaxpen.mpm.step``)
-  instead of ``jaxpen.simulate``'s one compiled scan, in both precisions: the largest particle
-  velocity difference after each step.  It says whether the divergence belongs to the
-  configuration or to how XLA compiled the run.
 
 The paper's sand, no friction, ``--duration`` of simulated time (default 10 µs; the float32
-case leaves float64 at 2 µs)::
+case left float64 at 2 µs)::
 
-    .venv/bin/python benchmarks/precision.py                      # every part (about 6 minutes)
+    .venv/bin/python benchmarks/precision.py                      # both parts (about 5 minutes)
     .venv/bin/python benchmarks/precision.py --parts divergence --cases flat:8:400:default
 """
 
@@ -106,44 +103,13 @@ def pressure(duration):
               f"σ_H, at {(k + 1) * interval * 1e6:g} µs ({seconds:.0f} s)", flush=True)
 
 
-def stepwise(duration):
-    """The flat nose, 8 cells/R, 400 m/s, every default, stepped one jitted step at a time."""
-    import jax.numpy as jnp
-    from jaxpen.config import layout
-    from jaxpen.mpm.state import Dynamic, init_state
-    from jaxpen.mpm.step import step
-    from jaxpen.simulation import time_step
-    velocity, params = 400.0, jaxpen.SandParams()
-    speeds = {}
-    for dtype in ("float64", "float32"):
-        cfg = problems.inverse_experiment("flat", cells_per_radius=8, duration=duration,
-                                          max_velocity=velocity, dtype=dtype)
-        dt = time_step(cfg, params, velocity)
-        dynamic = Dynamic(params=params, friction=jnp.asarray(0.0, cfg.dtype),
-                          dt=jnp.asarray(dt, cfg.dtype))
-        state = init_state(cfg, params, velocity)
-        advance = jax.jit(lambda s, cfg=cfg, dynamic=dynamic: step(cfg, dynamic, s))
-        n_steps = int(round(duration / float(dt)))
-        record = []
-        for _ in range(n_steps):
-            state = advance(state)
-            record.append(np.asarray(state.particles.v, float))
-        speeds[dtype] = np.array(record)
-    dv = np.abs(speeds["float32"] - speeds["float64"]).max(axis=(1, 2))
-    print(f"stepwise: flat, 8 cells/R, 400 m/s, {len(dv)} steps of {float(dt) * 1e9:.1f} ns "
-          f"(h = {layout(cfg).h * 1e3:g} mm); the largest particle velocity difference, m/s:")
-    for k in range(0, len(dv), 9):
-        print(f"  after step {k + 1:3d} ({(k + 1) * float(dt) * 1e6:5.2f} µs): {dv[k]:.2e}")
-    print(f"  largest over the {len(dv)} steps: {dv.max():.2e} m/s", flush=True)
-
-
-PARTS = ("divergence", "pressure", "stepwise")
+PARTS = ("divergence", "pressure")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", default=",".join(PARTS),
-                    help=f"comma-separated, of {', '.join(PARTS)} (default all)")
+                    help=f"comma-separated, of {', '.join(PARTS)} (default both)")
     ap.add_argument("--cases", default=DIVERGENCE_CASES,
                     help="divergence: nose:cells/R:velocity:transfer, comma-separated "
                          f"(transfer: {', '.join(TRANSFERS)}; default {DIVERGENCE_CASES})")
@@ -161,8 +127,6 @@ def main(argv=None):
         divergence(a.cases.split(","), a.duration)
     if "pressure" in a.parts.split(","):
         pressure(a.duration)
-    if "stepwise" in a.parts.split(","):
-        stepwise(min(a.duration, 4e-6))
 
 
 if __name__ == "__main__":

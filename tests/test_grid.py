@@ -90,6 +90,47 @@ def test_compiled_stencil_at_cell_centres_keeps_its_nodes_and_weights_together(d
     np.testing.assert_allclose(np.sum(np.asarray(st["wr"]), 1), 1.0, atol=tol)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_compiled_stencil_where_its_nodes_change_keeps_its_nodes_and_weights_together(dtype):
+    """Particles within a few ulps of the point where the stencil's first node changes (a
+    cell's centre moved by the tie's ulps), in r and in z, where a run carries particles at
+    random: the compiled stencil reproduces each particle's position from its nodes and
+    weights on both axes.  (XLA had contracted ``(z - z_lo) / h - c`` into one fused
+    multiply-add for the weights and not for the node index, and a float32 particle of the
+    flat nose at 400 m/s then took the nodes a cell off: 2000 m/s in one step.)"""
+    from jaxpen.mpm.shapes import TIE_ULPS
+    cfg = jaxpen.SimConfig(nose=jaxpen.FlatNose(R), cells_per_radius=8, container_radius=3 * R,
+                           soil_depth=0.02, headroom=0.004, duration=6e-6, dtype=dtype)
+    lay = layout(cfg)
+    h = float(lay.h)
+
+    def near_the_switch(origin, extent, cells):
+        tie = TIE_ULPS * float(np.finfo(dtype).eps) * max(float(extent), 1.0)
+        at = (origin + (np.asarray(cells, float) + 0.5 - tie) * h).astype(dtype)
+        steps = [at]
+        for sign in (-1, 1):
+            x = at
+            for _ in range(6):
+                x = np.nextafter(x, sign * np.inf, dtype=dtype)
+                steps.append(x)
+        return np.concatenate(steps)
+
+    r = near_the_switch(0.0, lay.n_r + 2, np.arange(1, 20))
+    z = near_the_switch(float(lay.z_lo), lay.n_z + 2, np.arange(2, 21))
+    x = jnp.asarray(np.stack([r, z], -1))
+    st = jax.jit(lambda p: stencil(p, lay))(x)
+    n_z = lay.n_z + 1  # rows of the base array per r index (transfers' layout)
+    br = np.asarray(st["base"]) // n_z - 1
+    bz = np.asarray(st["base"]) % n_z - 1
+    node_r = (br[:, None] + np.arange(3)) * h
+    node_z = float(lay.z_lo) + (bz[:, None] + np.arange(3)) * h
+    tol = 1e-5 if dtype == "float32" else 1e-12
+    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * h)
+    np.testing.assert_allclose(np.sum(np.asarray(st["wz"]) * node_z, 1), z, atol=tol * h)
+    # and the offsets the affine transfer uses are those of the same nodes
+    np.testing.assert_allclose(np.asarray(st["dxz"]), node_z - z[:, None], atol=tol * h)
+
+
 def test_graded_grid_runs_as_the_uniform_one_and_differentiates():
     """Where the body and the early flow meet only uniform cells (2R of them), the graded run
     gives the uniform run's force within 1 %; the mass on the grid is the particles' (the

@@ -18,16 +18,21 @@ def _weights(x, extent: float):
     """Weights and d/dx (per unit spacing) of the 3 nodes from ``floor(x - 1/2)``; ``x`` lies
     within ``[-1, extent]`` cells.
 
-    At a cell's centre (``x - 1/2`` a whole number) two stencils give the same weights, and
-    the middle particle of 3 × 3 per cell starts there.  XLA may compute ``x - 1/2`` once for
-    the node index and again for the weights, rounded differently (``x / h`` becomes a product
-    with ``1 / h``, contracted into a fused multiply-add in one place and not in the other), and
-    a particle within an ulp of the centre then took its weights from one stencil and its nodes
-    from the other: its mass, momentum and force went a cell off (float32 on a CPU with FMA).
-    So the tie is broken upward by :data:`TIE_ULPS` ulps of ``extent``, more than any such
-    rounding: every use picks the same stencil, and the weights, polynomials continuous across
-    the centre, change by O(ulp²).  (A constant, so that the step costs no more operations.)
+    XLA computes ``x - 1/2`` once for the node index and again for the weights, and ``x =
+    (z - z_lo) / h`` reaches them as a product with ``1 / h``, which LLVM contracts with the
+    subtraction into a fused multiply-add in one copy and not in the other.  A particle within
+    an ulp of the point where its first node changes then took its weights from one stencil
+    and its nodes from the other, a cell apart: its mass, momentum and force went to the wrong
+    nodes.  So ``x`` is first clamped to its range, an operation no multiply-add contracts
+    across: every copy then starts from the same rounded ``x``, and a subtraction and a floor of
+    the same numbers agree wherever they are computed.  (Before, a float32 particle of the flat
+    nose at 400 m/s, 8 cells/R, took 2000 m/s in one step this way: benchmarks/precision.py.)
+
+    The middle particle of 3 × 3 per cell starts at a cell's centre, where two stencils give
+    the same weights; the tie is broken upward by :data:`TIE_ULPS` ulps of ``extent``, which
+    changes the weights, polynomials continuous across the centre, by O(ulp²).
     """
+    x = jnp.clip(x, -1.0, float(extent))
     tie = TIE_ULPS * float(np.finfo(x.dtype).eps) * max(float(extent), 1.0)
     base = jnp.floor(x - (0.5 - tie))
     f = x - base
