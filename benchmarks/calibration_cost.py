@@ -202,14 +202,14 @@ def truth_chi2(tests, resolutions, overrides=None, target=16.0):
         for order in (1.0, 2.0):
             w = calibrate.richardson_weight(n1, n2, order, target)
             preds[f"{n1},{n2} to {to}, order {order:g}"] = fine + w * (fine - coarse)
-    orders = None
+    orders = observed = None
     if len(resolutions) >= 3 and target is None:
         three = resolutions[-3:]
         fits = [observed_order([runs[c][i] for c in three], three) for i in range(len(tests))]
         orders = np.array([p for p, _ in fits])
         fallback = preds[f"{three[1]},{three[2]} to {to}, order 2"]
-        preds[f"{','.join(map(str, three))} observed"] = np.where(
-            np.isfinite(orders), [lim for _, lim in fits], fallback)
+        observed = np.where(np.isfinite(orders), [lim for _, lim in fits], fallback)
+        preds[f"{','.join(map(str, three))} observed"] = observed
     for name, pred in preds.items():
         r = (tests.values - pred) / tests.uncertainties
         by_nose = {}
@@ -221,7 +221,8 @@ def truth_chi2(tests, resolutions, overrides=None, target=16.0):
               f"{np.max(np.abs(r)):.1f}, {tests.rows[int(np.argmax(np.abs(r)))].label()})",
               flush=True)
     if orders is not None:
-        _truth_rows(tests, resolutions, runs, preds, orders)
+        working = preds[f"{resolutions[0]},{resolutions[1]} to {to}, order 2"]
+        _truth_rows(tests, resolutions, runs, working, orders, observed)
 
 
 def _noise_free_limits(tests):
@@ -242,11 +243,8 @@ def _noise_free_limits(tests):
     return out
 
 
-def _truth_rows(tests, resolutions, runs, preds, orders):
+def _truth_rows(tests, resolutions, runs, working, orders, observed):
     limits = _noise_free_limits(tests)
-    three = resolutions[-3:]
-    observed = preds[f"{','.join(map(str, three))} observed"]
-    working = preds[f"{resolutions[0]},{resolutions[1]} to inf, order 2"]
     print("\n  every row: the data; the noise-free limit behind them and its GCI (where the data "
           "have a table of runs); the model at each resolution, the first pair at order 2 and "
           "the three finest at their observed order p, each as (model / limit − 1) %")

@@ -26,6 +26,7 @@ case left float64 at 2 µs)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -50,18 +51,16 @@ def _run(nose, cells, velocity, duration, dtype, transfer=None, cfl=None):
     kw = {} if transfer is None else {"transfer": transfer}
     if cfl is not None:
         kw["cfl"] = cfl
-    base = problems.inverse_experiment(nose, cells_per_radius=cells, duration=duration,
-                                       max_velocity=velocity, dtype=dtype, **kw)
-    n = int(round(duration / base.output_interval))
-    times = tuple(np.arange(1, n + 1) * base.output_interval)
     cfg = problems.inverse_experiment(nose, cells_per_radius=cells, duration=duration,
-                                      max_velocity=velocity, dtype=dtype,
-                                      outputs=jaxpen.Outputs(snapshot_times=times), **kw)
+                                      max_velocity=velocity, dtype=dtype, **kw)
+    n = int(round(duration / cfg.output_interval))
+    times = tuple(np.arange(1, n + 1) * cfg.output_interval)
+    cfg = dataclasses.replace(cfg, outputs=jaxpen.Outputs(snapshot_times=times))
     t0 = time.perf_counter()
     res = jaxpen.simulate(cfg, velocity=velocity)
     force = np.asarray(res.force, float)
     p_max = np.asarray(res.snapshots.pressure, float).max(axis=1)
-    return force, p_max, base.output_interval, time.perf_counter() - t0
+    return force, p_max, cfg.output_interval, time.perf_counter() - t0
 
 
 def _shock_stress(velocity):

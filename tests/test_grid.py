@@ -66,6 +66,24 @@ def test_graded_stencil_is_a_partition_of_unity_with_centred_offsets():
                                atol=1e-6 / h)
 
 
+def _compiled_stencil_on_its_own_nodes(r, z, lay, dtype):
+    """The compiled stencil of particles at ``(r, z)`` (m), checked to reproduce each
+    particle's position from its node indices and weights on both axes (Σ w x_node = x), with
+    the affine offsets of the same nodes; returns the stencil."""
+    st = jax.jit(lambda p: stencil(p, lay))(jnp.asarray(np.stack([r, z], -1)))
+    h = float(lay.h)
+    n_z = lay.n_z + 1  # rows of the base array per r index (transfers' layout)
+    br = np.asarray(st["base"]) // n_z - 1  # the r and z indices of the first node
+    bz = np.asarray(st["base"]) % n_z - 1
+    node_r = (br[:, None] + np.arange(3)) * h
+    node_z = float(lay.z_lo) + (bz[:, None] + np.arange(3)) * h
+    tol = 1e-5 if dtype == "float32" else 1e-12
+    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * h)
+    np.testing.assert_allclose(np.sum(np.asarray(st["wz"]) * node_z, 1), z, atol=tol * h)
+    np.testing.assert_allclose(np.asarray(st["dxz"]), node_z - z[:, None], atol=tol * h)
+    return st
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_compiled_stencil_at_cell_centres_keeps_its_nodes_and_weights_together(dtype):
     """Particles at and within a few ulps of a cell's centre (where the middle one of 3 × 3 per
@@ -80,13 +98,9 @@ def test_compiled_stencil_at_cell_centres_keeps_its_nodes_and_weights_together(d
     centres = (np.arange(1, 8) + 0.5).astype(dtype) * h
     steps = [np.nextafter(centres, sign * np.inf, dtype=dtype) for sign in (-1, 1)]
     r = np.concatenate([centres, *steps]).astype(dtype)
-    x = jnp.asarray(np.stack([r, np.full_like(r, lay.z_lo + 5.5 * lay.h)], -1))
-    st = jax.jit(lambda p: stencil(p, lay))(x)
-    n_z = lay.n_z + 1  # rows of the base array per r index (transfers' layout)
-    br = np.asarray(st["base"]) // n_z - 1  # the r index of the first node
-    node_r = (br[:, None] + np.arange(3)) * float(lay.h)
+    z = np.full_like(r, lay.z_lo + 5.5 * lay.h)
+    st = _compiled_stencil_on_its_own_nodes(r, z, lay, dtype)
     tol = 1e-5 if dtype == "float32" else 1e-12
-    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * float(h))
     np.testing.assert_allclose(np.sum(np.asarray(st["wr"]), 1), 1.0, atol=tol)
 
 
@@ -117,18 +131,7 @@ def test_compiled_stencil_where_its_nodes_change_keeps_its_nodes_and_weights_tog
 
     r = near_the_switch(0.0, lay.n_r + 2, np.arange(1, 20))
     z = near_the_switch(float(lay.z_lo), lay.n_z + 2, np.arange(2, 21))
-    x = jnp.asarray(np.stack([r, z], -1))
-    st = jax.jit(lambda p: stencil(p, lay))(x)
-    n_z = lay.n_z + 1  # rows of the base array per r index (transfers' layout)
-    br = np.asarray(st["base"]) // n_z - 1
-    bz = np.asarray(st["base"]) % n_z - 1
-    node_r = (br[:, None] + np.arange(3)) * h
-    node_z = float(lay.z_lo) + (bz[:, None] + np.arange(3)) * h
-    tol = 1e-5 if dtype == "float32" else 1e-12
-    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * h)
-    np.testing.assert_allclose(np.sum(np.asarray(st["wz"]) * node_z, 1), z, atol=tol * h)
-    # and the offsets the affine transfer uses are those of the same nodes
-    np.testing.assert_allclose(np.asarray(st["dxz"]), node_z - z[:, None], atol=tol * h)
+    _compiled_stencil_on_its_own_nodes(r, z, lay, dtype)
 
 
 def test_graded_grid_runs_as_the_uniform_one_and_differentiates():
