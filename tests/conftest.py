@@ -9,8 +9,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # agree to round-off (1e-14; no fast-math either way).  And one LLVM module per program, not
 # split for parallel code generation: with two pytest workers on two cores there is no idle
 # core to split for (the four heaviest test files 12 % faster, measured side by side).
-# Performance is measured in benchmarks/ with XLA's defaults, where the MPM forward is 1.2-1.4x
-# faster with the fusion emitters.  Set before JAX starts; subprocesses inherit them.
+# The few long forward runs compile at level 2 instead (tests/helpers.py, LONG_RUN_OPTIONS:
+# at level 0 they run 3-4x slower).  Performance is measured in benchmarks/ with XLA's
+# defaults, where the MPM forward is 1.2-1.4x faster with the fusion emitters.  Set before JAX starts; subprocesses inherit them.
 for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false",
               "--xla_cpu_parallel_codegen_split_count=1"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):

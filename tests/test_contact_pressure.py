@@ -11,6 +11,8 @@ import jaxpen
 from jaxpen import problems
 from jaxpen.mpm.contact import bin_pressure, pressure_bins
 
+from helpers import simulate_long
+
 PARAMS = jaxpen.SandParams()
 TINY = jaxpen.SimConfig(nose=jaxpen.FlatNose(0.005), cells_per_radius=3,
                         container_radius=0.015, soil_depth=0.02, headroom=0.004,
@@ -79,7 +81,7 @@ def test_cone_profile_on_immersed_part_only():
     # cone is then narrower than two cells); the flank takes load after that.
     cfg = problems.constant_rate("cone", cells_per_radius=4, duration=60e-6,
                                  outputs=jaxpen.Outputs(pressure_bins=12))
-    res = jaxpen.simulate(cfg, velocity=225.0, friction=0.3).check()
+    res = simulate_long(cfg, velocity=225.0, friction=0.3)
     cp = res.contact_pressure
     p, dist = np.asarray(cp.pressure), np.asarray(cp.distance)
     assert np.all(np.isfinite(p)) and np.all(p >= 0)

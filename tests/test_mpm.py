@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference, with_field
+from helpers import LONG_RUN_OPTIONS, central_difference, with_field
 
 import jaxpen
 
@@ -92,7 +92,8 @@ def test_jvp_and_grad_match_finite_differences():
     x0 = jnp.array([float(getattr(PARAMS, name)) for name in names] + [0.3])
     # forward mode one tangent at a time through one jitted jvp, whose primal outputs also give
     # the central differences below: one forward-mode compilation serves both
-    with_tangent = jax.jit(lambda x, t: jax.jvp(of_x, (x,), (t,)))
+    with_tangent = jax.jit(lambda x, t: jax.jvp(of_x, (x,), (t,)),
+                           compiler_options=LONG_RUN_OPTIONS)  # (21 runs of it below)
     unit = np.eye(len(x0))
     fwd = np.stack([np.asarray(with_tangent(x0, jnp.asarray(e))[1]) for e in unit], axis=1)
     # reverse mode of one weighted sum in which each output weighs alike: an error in any

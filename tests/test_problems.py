@@ -8,6 +8,8 @@ import pytest
 import jaxpen
 from jaxpen import problems, signals
 
+from helpers import simulate_long
+
 COARSE = dict(cells_per_radius=4, duration=40e-6)
 
 
@@ -29,7 +31,7 @@ def test_presets_build_and_override():
 @pytest.mark.parametrize("nose", ["flat", "hemisphere", "cone"])
 def test_presets_run_stably_with_wall_friction(nose):
     cfg = problems.inverse_experiment(nose, **COARSE)
-    r = jaxpen.simulate(cfg, velocity=276.0, friction=0.2).check()
+    r = simulate_long(cfg, velocity=276.0, friction=0.2)
     assert not bool(r.unstable.any())
     assert float(r.max_cfl.max()) < 1.0
     f = np.asarray(r.force)
@@ -44,11 +46,11 @@ def test_elastic_rod_peak_close_to_rigid_and_soft_rod_capped():
     # 8R of soil (not the presets' 12R): a relief wave from the bottom (at ~3300 m/s) is back
     # at the face after ~50 µs, past this 40 µs run, and the run costs a third less
     rod_case = dict(cells_per_radius=6, duration=40e-6, soil_depth=0.08, particles_per_cell=2)
-    rigid = jaxpen.simulate(problems.inverse_experiment("flat", **rod_case), velocity=276.0).check()
-    steel = jaxpen.simulate(problems.inverse_experiment("flat", rod="steel", **rod_case),
-                            velocity=276.0).check()
-    soft = jaxpen.simulate(problems.inverse_experiment("flat", rod="soft", **rod_case),
-                           velocity=276.0).check()
+    rigid = simulate_long(problems.inverse_experiment("flat", **rod_case), velocity=276.0)
+    steel = simulate_long(problems.inverse_experiment("flat", rod="steel", **rod_case),
+                          velocity=276.0)
+    soft = simulate_long(problems.inverse_experiment("flat", rod="soft", **rod_case),
+                         velocity=276.0)
     p_rigid = float(signals.peak_force(rigid))
     p_steel = float(signals.peak_force(steel))
     assert p_steel < p_rigid

@@ -84,7 +84,10 @@ def test_unloading_law_is_swappable():
         return jnp.where(rho >= rho_max - 1.0, p_max, 0.0), jnp.zeros_like(rho)
 
     assert soil.pressure(1990.0, 2000.0, P, unloading=vertical) == 0.0
-    assert soil.pressure(2010.0, 2000.0, P, unloading=vertical) == soil.loading_pressure(2010.0, P)
+    # past the largest density reached the law is the loading curve's (two compiled
+    # programs: equal to round-off, bit for bit only at some optimisation levels)
+    assert float(soil.pressure(2010.0, 2000.0, P, unloading=vertical)) == pytest.approx(
+        float(soil.loading_pressure(2010.0, P)), rel=1e-15)
 
 
 def _random_deviators(key, n):
