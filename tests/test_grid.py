@@ -12,6 +12,8 @@ import jaxpen
 from jaxpen.config import layout
 from jaxpen.mpm.shapes import stencil
 
+from helpers import LONG_RUN_OPTIONS
+
 R = 0.005
 
 
@@ -156,7 +158,8 @@ def test_graded_grid_runs_as_the_uniform_one_and_differentiates():
     G0 = float(params.G)
     step = 1e-4 * G0
     Gs = jnp.array([G0 - step, G0, G0 + step])
-    values, slopes = jax.jit(jax.vmap(lambda G: jax.jvp(observed, (G,), (1.0,))))(Gs)
+    values, slopes = jax.jit(jax.vmap(lambda G: jax.jvp(observed, (G,), (1.0,))),
+                             compiler_options=LONG_RUN_OPTIONS)(Gs)
     values, slopes = np.asarray(values), np.asarray(slopes)
     assert abs(values[1, 1] - 1) < 1e-12
     assert abs(values[1, 0] / float(jnp.mean(uniform.force)) - 1) < 0.01
