@@ -11,7 +11,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # core to split for (the four heaviest test files 12 % faster, measured side by side).
 # The few long forward runs compile at level 2 instead (tests/helpers.py, LONG_RUN_OPTIONS:
 # at level 0 they run 3-4x slower).  Performance is measured in benchmarks/ with XLA's
-# defaults, where the MPM forward is 1.2-1.4x faster with the fusion emitters.  Set before JAX starts; subprocesses inherit them.
+# defaults, where the MPM forward is 1.2-1.4x faster with the fusion emitters.  Set before
+# JAX starts; subprocesses inherit them.
 for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false",
               "--xla_cpu_parallel_codegen_split_count=1"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
