@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 
 import jaxpen  # noqa: E402
 from jaxpen import analytic, problems, signals  # noqa: E402
-from jaxpen.convergence import grid_convergence_index, observed_order, richardson  # noqa: E402
+from jaxpen.convergence import continuum_limit, observed_order, richardson  # noqa: E402
 from jaxpen.bodies import rounded_flat_nose  # noqa: E402
 from jaxpen.simulation import _simulate  # noqa: E402
 from calibrate import richardson_weight  # noqa: E402
@@ -387,27 +387,22 @@ def render(rows, costs, contact):
         if not all(key in rows[c] for c in cells):
             continue  # (a case --cases left out)
         vals = [rows[c][key] for c in cells]
-        # (fewer than three resolutions: no order; one: no extrapolation either)
-        p, fstar = (observed_order(cells=cells, values=vals) if len(cells) >= 3
-                    else (float("nan"), float("nan")))
+        # the limit and its stated uncertainty, Roache's GCI of the finest run (two series
+        # converge to one limit where theirs lie within their GCIs combined); one resolution:
+        # no extrapolation
+        fstar, p, observed, gci = (continuum_limit(vals, cells) if len(cells) >= 2
+                                   else (float("nan"), float("nan"), False, float("nan")))
         note = ""
-        observed = 0.5 <= p <= 3.0
         if len(cells) >= 2 and not observed:
             # No asymptotic range in the three finest (or noise dominates their differences):
-            # extrapolate the two finest at first order, the solver's order elsewhere.
-            note = (f" (3-point order {p:.2f}: p = 1 assumed)" if len(cells) >= 3
-                    else " (p = 1 assumed)")
-            fstar = richardson(vals[-2], vals[-1], (cells[-2], cells[-1]))
+            # the two finest at first order, the solver's order elsewhere.
+            note = (f" (3-point order {observed_order(vals, cells)[0]:.2f}: p = 1 assumed)"
+                    if len(cells) >= 3 else " (p = 1 assumed)")
             p = float("nan")
         txt = []
         for v in vals:
             err = (v / fstar - 1) * 100 if np.isfinite(fstar) else float("nan")
             txt.append(f"{v:.3g} ({err:+.0f}%)")
-        # the limit's stated uncertainty: Roache's GCI of the finest run (two series converge
-        # to one limit where theirs lie within their GCIs combined)
-        gci = (grid_convergence_index(vals[-2], vals[-1], (cells[-2], cells[-1]),
-                                      p if observed else 1.0, observed)
-               if len(cells) >= 2 else float("nan"))
         line = f"| {label} | " + " | ".join(txt) + f" | {p:.2f} | {fstar:.4g} ± {gci:.2g}{note}"
         summary[key] = dict(values=vals, order=p, richardson=fstar, gci=gci)
         if pair:

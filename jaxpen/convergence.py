@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["richardson", "observed_order", "grid_convergence_index"]
+__all__ = ["richardson", "observed_order", "grid_convergence_index", "continuum_limit",
+           "ORDER_RANGE"]
 
 
 def richardson(coarse, fine, cells: tuple[float, float], order: float = 1.0):
@@ -120,3 +121,38 @@ def grid_convergence_index(coarse, fine, cells: tuple[float, float], order: floa
         raise ValueError(f"order = {order!r} must be > 0")
     safety = GCI_SAFETY_OBSERVED if observed else GCI_SAFETY_ASSUMED
     return safety * abs(fine - coarse) / ((c1 / c0) ** float(order) - 1.0)
+
+
+#: The observed orders a series' limit is extrapolated with.  Outside it the three finest runs
+#: are not in their asymptotic range (or noise dominates their differences), and the limit is
+#: the two finest runs' at first order, the order of the body's O(h) widening.
+ORDER_RANGE = (0.5, 3.0)
+
+
+def continuum_limit(values, cells, order_range=ORDER_RANGE) -> tuple[float, float, bool, float]:
+    """The limit of a resolution series, the order it was extrapolated with, and its uncertainty.
+
+    With three or more resolutions whose three finest give an order (:func:`observed_order`)
+    in ``order_range``, the limit is that order's; otherwise it is the first-order Richardson
+    value of the two finest runs (:func:`richardson`).  The uncertainty is the finest run's
+    grid convergence index at the order used (:func:`grid_convergence_index`: safety factor
+    1.25 for an observed order, 3 for the assumed one).
+
+    Args:
+        values: the quantity at each resolution (floats, any unit).
+        cells: the resolutions, cells per radius, increasing; at least two.
+        order_range: ``(lowest, highest)`` order accepted as observed.
+
+    Returns:
+        ``(limit, order, observed, gci)``: the limit and its GCI in the quantity's unit, the
+        order used, and whether it was observed (``False``: assumed 1).
+    """
+    values, cells = [float(v) for v in values], [float(c) for c in cells]
+    if len(values) != len(cells) or len(cells) < 2:
+        raise ValueError("continuum_limit needs a value at each of at least two resolutions")
+    order, limit = observed_order(values, cells) if len(cells) >= 3 else (np.nan, np.nan)
+    observed = bool(np.isfinite(order) and order_range[0] <= order <= order_range[1])
+    if not observed:
+        order, limit = 1.0, float(richardson(values[-2], values[-1], tuple(cells[-2:]), 1.0))
+    gci = grid_convergence_index(values[-2], values[-1], tuple(cells[-2:]), order, observed)
+    return float(limit), float(order), observed, float(gci)

@@ -3,15 +3,17 @@
 The solver runs the twin's tests (flat, hemisphere and 30° cone, R = 1 cm, at 200, 300 and
 400 m/s; peak and quasi-steady force, the cone's drag coefficient) at the paper's constants
 (``SandParams()``) on three resolutions with its default transfer (``FMPM(6, affine=True)``) on
-the radially graded grid, float32.  Each row is extrapolated to zero cell size:
+the radially graded grid, float32.  Each row is extrapolated to zero cell size as every
+resolution study here extrapolates (:func:`jaxpen.convergence.continuum_limit`):
 
-* with the order observed through the three resolutions (:func:`jaxpen.convergence.observed_order`) where
-  that order lies in [0.5, 4] (the row is in its asymptotic range);
+* with the order observed through the three resolutions where that order lies in
+  ``jaxpen.convergence.ORDER_RANGE``, [0.5, 3] (the row is in its asymptotic range);
 * otherwise at first order from the two finest (the order the body's O(h) widening gives).
 
 Its own discretisation uncertainty is Roache's grid convergence index of the finest run,
 ``Fs |F_fine - F_mid| / (r^p - 1)``, with safety factor Fs = 1.25 where the order was observed
-and 3 where it was assumed.  The file's ``value`` is the extrapolated value with 4 %
+and 3 where it was assumed.  (The bundled file was made with [0.5, 4]; no row's order lies
+between 3 and 4, so it is the same file.)  The file's ``value`` is the extrapolated value with 4 %
 multiplicative Gaussian noise (``--seed``); its ``uncertainty`` is the noise and the
 discretisation uncertainty in quadrature: what a measurement's stated uncertainty must cover.
 The calibration model (APIC on the uniform grid, 4 and 7 cells/R) made none of it.
@@ -48,13 +50,11 @@ from calibrate.data import Measurement, TestSet  # noqa: E402
 from calibrate.model import make_model  # noqa: E402
 import jaxpen  # noqa: E402
 from jaxpen import SandParams  # noqa: E402
-from jaxpen.convergence import grid_convergence_index, observed_order, richardson  # noqa: E402
+from jaxpen.convergence import continuum_limit  # noqa: E402
 
 from make_twin_data import MPM_TESTS, MPM_VELOCITIES, conditions  # noqa: E402
 
 RESOLUTIONS = (8, 12, 16)
-#: orders accepted as observed (outside: the row is not in its asymptotic range)
-ORDER_RANGE = (0.5, 4.0)
 DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "calibrate", "data")
 
 
@@ -78,20 +78,6 @@ def run_resolution(cells: int, runs_dir: str) -> dict:
     return out
 
 
-def extrapolate(values, cells):
-    """``(limit, order, observed, uncertainty)`` of one row from its values at ``cells``.
-
-    ``observed`` says whether the order came from the runs (in :data:`ORDER_RANGE`) or was
-    assumed (1); ``uncertainty`` is the grid convergence index of the finest run (same unit)."""
-    p, limit = observed_order(values, cells)
-    observed = bool(np.isfinite(p) and ORDER_RANGE[0] <= p <= ORDER_RANGE[1])
-    if not observed:
-        p = 1.0
-        limit = float(richardson(values[-2], values[-1], tuple(cells[-2:]), 1.0))
-    gci = grid_convergence_index(values[-2], values[-1], tuple(cells[-2:]), p, observed)
-    return float(limit), float(p), observed, float(gci)
-
-
 def combine(runs_dir: str, noise: float, seed: int, out_dir: str) -> None:
     runs = {}
     for name in sorted(os.listdir(runs_dir)):
@@ -112,7 +98,7 @@ def combine(runs_dir: str, noise: float, seed: int, out_dir: str) -> None:
     measured, table = [], []
     for m, z in zip(rows, draws):
         vals = [runs[c]["values"][_key(m)] for c in cells]
-        limit, p, observed, gci = extrapolate(vals, cells)
+        limit, p, observed, gci = continuum_limit(vals, cells)
         value = limit * (1.0 + noise * z)
         unc = float(np.hypot(noise * abs(value), gci))
         measured.append(Measurement(m.nose, m.half_angle_deg, m.radius, m.velocity, m.quantity,

@@ -142,13 +142,12 @@ def test_cli_fits_and_writes_the_results(tmp_path, capsys):
                      "--no-progress"]) == 2
 
 
-def test_the_continuum_twin_is_its_runs_extrapolated(monkeypatch):
+def test_the_continuum_twin_is_its_runs_extrapolated():
     """continuum_twin.csv against continuum_twin_runs.csv: each value is its row's limit with
     the stated noise, recomputed from the three resolutions' forces, and its uncertainty the
     noise and the grid convergence index in quadrature."""
     import csv
-    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(__file__), "..", "scripts"))
-    from make_continuum_twin import extrapolate
+    from jaxpen.convergence import continuum_limit
     tests = calibrate.load_tests(calibrate.data_path("continuum_twin.csv"))
     twin = calibrate.load_tests(calibrate.data_path("twin.csv"))
     assert [m.label() for m in tests] == [m.label() for m in twin]  # the same tests
@@ -160,8 +159,8 @@ def test_the_continuum_twin_is_its_runs_extrapolated(monkeypatch):
     for m, row in zip(tests, runs):
         assert (row["nose"], float(row["velocity"]), row["quantity"]) == (
             m.nose, m.velocity, m.quantity)
-        limit, order, observed, gci = extrapolate([float(row[f"cells_{c}"]) for c in cells],
-                                                  cells)
+        limit, order, observed, gci = continuum_limit(
+            [float(row[f"cells_{c}"]) for c in cells], cells)
         assert limit == pytest.approx(float(row["limit"]), rel=1e-6)
         assert gci == pytest.approx(float(row["gci"]), rel=1e-5)  # six digits kept
         assert observed == (row["order_kind"] == "observed")

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpen.convergence import grid_convergence_index, observed_order, richardson
+from jaxpen.convergence import continuum_limit, grid_convergence_index, observed_order, richardson
 
 
 @pytest.mark.parametrize("p", [0.7, 1.0, 2.0])
@@ -49,3 +49,25 @@ def test_grid_convergence_index_is_the_safety_factor_times_the_finest_runs_dista
         grid_convergence_index(1.0, 2.0, (16, 12), 1.0)
     with pytest.raises(ValueError, match="order"):
         grid_convergence_index(1.0, 2.0, (12, 16), 0.0)
+
+
+def test_the_continuum_limit_takes_an_observed_order_in_its_range_else_the_finest_pairs_first():
+    cells = (8, 12, 16)
+    second = [55.0 + 900.0 * (1.0 / c) ** 2.0 for c in cells]
+    limit, order, observed, gci = continuum_limit(second, cells)
+    assert observed and order == pytest.approx(2.0, rel=1e-9)
+    np.testing.assert_allclose(limit, 55.0, rtol=1e-9)
+    np.testing.assert_allclose(gci, 1.25 * (second[2] - 55.0), rtol=1e-8)
+    # an order past the range (3.5): not trusted, so the finest pair at first order, and the
+    # assumed order's safety factor
+    steep = [55.0 + 9e4 * (1.0 / c) ** 3.5 for c in cells]
+    limit, order, observed, gci = continuum_limit(steep, cells)
+    assert not observed and order == 1.0
+    np.testing.assert_allclose(limit, richardson(steep[1], steep[2], (12, 16)), rtol=1e-12)
+    np.testing.assert_allclose(gci, grid_convergence_index(steep[1], steep[2], (12, 16), 1.0,
+                                                           observed=False), rtol=1e-12)
+    assert continuum_limit(steep, cells, order_range=(0.5, 4.0))[2]  # a wider range takes it
+    assert not continuum_limit([60.0, 62.0, 61.0], cells)[2]  # not monotone
+    assert not continuum_limit(second[1:], cells[1:])[2]  # two runs: always assumed
+    with pytest.raises(ValueError, match="at least two"):
+        continuum_limit([1.0], [8])
