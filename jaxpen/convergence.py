@@ -9,9 +9,11 @@ which widens the body by O(h); the flat nose's quasi-steady force at about secon
 12 cells per radius), so two runs at coarse resolutions give a far better estimate of
 ``F*`` than one run at a fine one, at a fraction of its cost.
 
-The functions are plain arithmetic on their inputs: they work on Python floats, NumPy arrays
-and JAX arrays alike, under ``jit``, ``vmap`` and ``grad`` (the extrapolated gradient is the
-extrapolation of the gradients).
+:func:`richardson` and :func:`grid_convergence_index` are plain arithmetic on their inputs:
+they work on Python floats, NumPy arrays and JAX arrays alike, under ``jit``, ``vmap`` and
+``grad`` (the extrapolated gradient is the extrapolation of the gradients).
+:func:`observed_order` and :func:`continuum_limit` (one series' limit, the order it was taken
+at and its uncertainty, as every resolution study here states them) take concrete floats.
 """
 
 from __future__ import annotations
