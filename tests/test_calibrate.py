@@ -16,6 +16,8 @@ from calibrate.space import TRANSFORMS, ParameterSpace
 from calibrate.model import Model
 from jaxpen import SandParams, soil
 
+from helpers import LONG_RUN_OPTIONS
+
 TRUE = {k: float(getattr(SandParams(), k)) for k in ("M", "n", "A", "B", "G", "alpha")}
 START = {k: v * f for (k, v), f in zip(TRUE.items(), (1.3, 0.7, 1.3, 0.7, 1.3, 0.7))}
 
@@ -271,6 +273,7 @@ def test_mpm_model_predicts_and_differentiates_a_tiny_case():
     tests = TestSet(rows)
     space = ParameterSpace(("A", "alpha"))
     _, _, res, jac = _compiled(tests, model, space)
+    res = jax.jit(res, compiler_options=LONG_RUN_OPTIONS)  # (18 runs of it below)
     u = jnp.asarray(space.to_unconstrained(SandParams()))
     r, J = jac(u)
     assert np.all(np.isfinite(np.asarray(J)))
