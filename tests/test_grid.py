@@ -68,6 +68,10 @@ def test_graded_stencil_is_a_partition_of_unity_with_centred_offsets():
                                atol=1e-6 / h)
 
 
+#: round-off of a compiled stencil's positions and weights, relative (per cell for positions)
+STENCIL_TOL = {"float32": 1e-5, "float64": 1e-12}
+
+
 def _compiled_stencil_on_its_own_nodes(r, z, lay, dtype):
     """The compiled stencil of particles at ``(r, z)`` (m), checked to reproduce each
     particle's position from its node indices and weights on both axes (Σ w x_node = x), with
@@ -79,7 +83,7 @@ def _compiled_stencil_on_its_own_nodes(r, z, lay, dtype):
     bz = np.asarray(st["base"]) % n_z - 1
     node_r = (br[:, None] + np.arange(3)) * h
     node_z = float(lay.z_lo) + (bz[:, None] + np.arange(3)) * h
-    tol = 1e-5 if dtype == "float32" else 1e-12
+    tol = STENCIL_TOL[dtype]
     np.testing.assert_allclose(np.sum(np.asarray(st["wr"]) * node_r, 1), r, atol=tol * h)
     np.testing.assert_allclose(np.sum(np.asarray(st["wz"]) * node_z, 1), z, atol=tol * h)
     np.testing.assert_allclose(np.asarray(st["dxz"]), node_z - z[:, None], atol=tol * h)
@@ -102,8 +106,7 @@ def test_compiled_stencil_at_cell_centres_keeps_its_nodes_and_weights_together(d
     r = np.concatenate([centres, *steps]).astype(dtype)
     z = np.full_like(r, lay.z_lo + 5.5 * lay.h)
     st = _compiled_stencil_on_its_own_nodes(r, z, lay, dtype)
-    tol = 1e-5 if dtype == "float32" else 1e-12
-    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]), 1), 1.0, atol=tol)
+    np.testing.assert_allclose(np.sum(np.asarray(st["wr"]), 1), 1.0, atol=STENCIL_TOL[dtype])
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
