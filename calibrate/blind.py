@@ -73,7 +73,10 @@ def predict_held_out(tests: TestSet, held_out: Callable[[Measurement], bool], mo
 
     The fit's optimum does not depend on where it starts, so it may start from a fit of every
     row (its answer and, as ``initial_jacobian``, the rows of its Jacobian the blind fit keeps):
-    the held-out rows then shape its path only, and it needs few iterations.
+    the held-out rows then shape its path only, and it needs few iterations.  With a Jacobian
+    measured at that answer, one accepted step (``max_accepted=1``, the demo's) is the
+    one-step estimator: the optimum without the held-out rows to first order in how far
+    they move it.
 
     Args:
         tests: the data.

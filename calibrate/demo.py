@@ -27,9 +27,10 @@ holds M, B and G at the paper's values, here the truth.  From a start 30 % off, 
    (:func:`calibrate.stages.mpm_chain`, which builds ``jaxpen-calibrate --model mpm``'s
    chain too).
 
-Then, unless ``--no-blind``, the working model fits the flat and hemisphere rows alone (from
-the answer and Jacobian of the fit of every row: the optimum does not depend on the start) and
-predicts the cone rows it never saw (:func:`calibrate.predict_held_out`).  ``--profile``
+Then, unless ``--no-blind``, the working model fits the flat and hemisphere rows alone and
+predicts the cone rows it never saw (:func:`calibrate.predict_held_out`): one accepted step
+from the answer of the fit of every row, with the Jacobian measured there by central
+differences (the one-step estimator, :data:`BLIND_BUDGET`).  ``--profile``
 evaluates the loss along the answer's least-determined direction (:mod:`calibrate.profile`),
 ``--one-more`` runs one more accepted step (up to three iterations) to show how stable the
 uncertainties are.
@@ -79,7 +80,8 @@ MPM_FREE = ("n", "A", "alpha")
 #: per ``--data``: the file, and the resolution it stands for (cells per radius; None: the
 #: continuum) that the working stage extrapolates to
 DATA = {"continuum": ("continuum_twin.csv", None), "twin": ("twin.csv", 16)}
-#: the nose whose rows the blind fit leaves out and predicts, and that fit's iterations
+#: the nose whose rows the blind fit leaves out and predicts, and the most iterations that
+#: fit takes to find its one accepted step (``fit(max_accepted=1)``: the one-step estimator)
 BLIND_NOSE, BLIND_BUDGET = "cone", 3
 #: the most iterations ``--one-more`` takes to find one accepted step
 ONE_MORE_TRIES = 3
@@ -173,15 +175,20 @@ def mpm_demo(a, compilations: CompilationCounter) -> int:
     blind = None
     if a.blind:
         # The working model fitted without the cone rows, which it then predicts: rows a fit
-        # never saw, where a twin experiment reproduces its own data.  Its optimum does not
-        # depend on the start, so it starts from the answer and Jacobian of every row's fit.
+        # never saw, where a twin experiment reproduces its own data.  Leaving rows out moves
+        # the optimum by what one Gauss-Newton step from every row's answer, on the Jacobian
+        # measured there, gives to first order: one accepted step is the blind answer.  Steps
+        # after it chase the float32 model's roughness (at the working stage's answer its
+        # Jacobian predicts a gain of 0.01 in chi^2 where its last step gained 0.35), and a
+        # rejected one damps the next instead of re-measuring that Jacobian by rougher
+        # forward differences.
         print(f"\nBlind prediction: {model.label} fitted without the {BLIND_NOSE} rows, from "
               "the answer above, then predicting them", flush=True)
         blind = calibrate.predict_held_out(
             tests, lambda m: m.nose == BLIND_NOSE, model, free=MPM_FREE, start=final.params,
             base=true_params, initial_jacobian=final.jacobian_u,
-            sensitivities_at_start=final.jacobian_kind != "broyden", refresh_jacobian=True,
-            max_iter=BLIND_BUDGET,
+            sensitivities_at_start=final.jacobian_kind != "broyden",
+            max_iter=BLIND_BUDGET, max_accepted=1,
             state_dir=os.path.join(a.out, "blind"), resume=a.resume,
             progress=not a.no_progress, ftol=1e-3, xtol=1e-3, gtol=1e-6,
             chi2_tol=CONVERGED_CHI2)
@@ -254,13 +261,9 @@ def _one_more_iteration(used, model, final, base, a):
               initial_jacobian=final.jacobian_u, state_dir=folder, progress=not a.no_progress,
               ftol=1e-3, xtol=1e-3, gtol=1e-6)
     resume = a.resume and os.path.exists(os.path.join(folder, "fit_state.json"))
-    for tries in range(1, ONE_MORE_TRIES + 1):
-        more = calibrate.fit(used, model, max_iter=tries, resume=resume or tries > 1, **kw)
-        if _accepted(more) or more.converged:
-            break
-    # the errors at where it ended (no iteration more: the state is at its budget)
-    return calibrate.fit(used, model, max_iter=tries, resume=True, jacobian_at_answer=True,
-                         **kw), tries
+    more = calibrate.fit(used, model, max_iter=ONE_MORE_TRIES, max_accepted=1, resume=resume,
+                         jacobian_at_answer=True, **kw)
+    return more, more.iterations
 
 
 def main(argv=None) -> int:

@@ -230,7 +230,7 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
         callback: Callable | None = None, jacobian: str = "exact",
         initial_jacobian=None, initial_jacobian_residuals=None,
         difference_model: Model | None = None, jacobian_at_answer: bool = False,
-        refresh_jacobian: bool = False) -> FitResult:
+        refresh_jacobian: bool = False, max_accepted: int | None = None) -> FitResult:
     """Fit the free soil constants to a test set; returns a :class:`FitResult` (SI units).
 
     Args:
@@ -268,6 +268,10 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
             per constant, once per accepted point, not in the last iteration): a secant
             Jacobian that no longer predicts the loss otherwise only shortens the steps,
             iteration after iteration.
+        max_accepted: LM only: stop once this many steps have been accepted (a resumed fit's
+            included), within ``max_iter`` iterations: one step from a nearby answer with the
+            Jacobian measured there (the one-step estimator of a blind fit, or ``--one-more``'s
+            stability check); ``None``: no such limit.
 
     Raises:
         ValueError: bad options, no row the model can predict, an unusable or unstable start.
@@ -279,6 +283,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
     model = make_model(model) if isinstance(model, str) else model
     if optimizer not in ("lm", "adam", "lbfgs"):
         raise ValueError(f"unknown optimizer {optimizer!r}; use lm, adam or lbfgs")
+    if max_accepted is not None and (optimizer != "lm" or int(max_accepted) < 1):
+        raise ValueError(f"max_accepted={max_accepted!r}: give a whole number of accepted "
+                         "steps, at least 1, with optimizer lm (None: no limit)")
     if jacobian not in ("exact", "broyden", "difference") or (jacobian != "exact"
                                                              and optimizer != "lm"):
         raise ValueError(f"jacobian={jacobian!r}: use 'exact', or 'broyden' or 'difference' "
@@ -340,7 +347,8 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
                        difference_step=DIFFERENCE_STEP if jacobian == "difference" else None,
                        difference_ev=(_Evaluator(used, difference_model, space)
                                       if difference_model is not None else None),
-                       refresh=refresh_jacobian and jacobian != "exact")
+                       refresh=refresh_jacobian and jacobian != "exact",
+                       max_accepted=max_accepted)
     finally:
         reporter.close()
     u = np.asarray(state["u"], dtype=float)
@@ -482,7 +490,7 @@ def _gauss_newton_gain(J, g) -> float:
 def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, callback,
             ftol, xtol, gtol, start_values, chi2_tol=None, max_step=MAX_STEP, broyden=False,
             J0=None, J0_residuals=None, difference_step=None, difference_ev=None,
-            refresh=False, **__):
+            refresh=False, max_accepted=None, **__):
     """Levenberg–Marquardt (damping ``lam I`` in ``u``) with Nielsen's damping update.
 
     An iteration is one evaluated trial step, accepted or rejected (a trial that is not a
@@ -493,7 +501,7 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     a forward evaluation only and ``J`` follows Broyden's update; ``r`` and ``J`` are then
     part of the saved state.  With ``refresh`` a rejected trial replaces ``J`` by forward
     differences of ``ev`` at ``u`` (once until a step is accepted; ``refreshed`` in the
-    history).
+    history).  With ``max_accepted`` it stops once the history holds that many accepted steps.
     """
     if saved is None:
         state = _new_state(fingerprint, u0, start_values)
@@ -539,7 +547,12 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
     loss = 0.5 * float(r @ r)
     state["loss"] = loss
     report(state["iteration"], u, loss)
-    while state["iteration"] < max_iter and not state["converged"]:
+
+    def enough_accepted():
+        return max_accepted is not None and sum(
+            bool(h.get("accepted")) for h in state["history"]) >= max_accepted
+
+    while state["iteration"] < max_iter and not state["converged"] and not enough_accepted():
         lam, nu = state["lam"], state["nu"]
         g = J.T @ r
         H = J.T @ J
@@ -647,7 +660,8 @@ def _run_lm(_, u0, trial, ev, max_iter, state_path, saved, fingerprint, report, 
         _save(state_path, state, callback)
         report(state["iteration"], u, loss, {"lam": f"{state['lam']:.1e}"})
     if not state["converged"]:
-        state["message"] = f"stopped at max_iter = {max_iter}"
+        state["message"] = (f"stopped after {max_accepted} accepted step(s) (max_accepted)"
+                            if enough_accepted() else f"stopped at max_iter = {max_iter}")
     _save(state_path, state, None)
     return state
 

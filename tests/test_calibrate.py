@@ -319,6 +319,24 @@ def test_a_rejected_step_re_measures_a_misleading_secant_jacobian():
     assert not any(h.get("refreshed") for h in plain.history)
 
 
+def test_max_accepted_stops_the_fit_after_that_many_accepted_steps():
+    # the same path as an unlimited fit, cut after its first accepted step: the one-step
+    # estimator of the demo's blind fit and of --one-more
+    tests = calibrate.load_tests(calibrate.data_path("twin_analytic.csv"))
+    kw = dict(free=("n", "A", "alpha"), start={"n": 1.5, "A": 420.0, "alpha": 0.5},
+              progress=False)
+    one = calibrate.fit(tests, "analytic", max_iter=10, max_accepted=1, **kw)
+    assert sum(bool(h["accepted"]) for h in one.history) == 1 and one.history[-1]["accepted"]
+    assert not one.converged and "max_accepted" in one.message
+    same = calibrate.fit(tests, "analytic", max_iter=one.iterations, **kw)
+    assert same.params == one.params and same.loss == one.loss
+    assert calibrate.fit(tests, "analytic", max_iter=one.iterations + 1,
+                         **kw).iterations == one.iterations + 1
+    for bad in (dict(max_accepted=0), dict(max_accepted=1, optimizer="adam")):
+        with pytest.raises(ValueError, match="max_accepted"):
+            calibrate.fit(tests, "analytic", max_iter=3, **kw, **bad)
+
+
 def test_the_demo_counts_a_step_as_taken_by_its_history_not_by_the_constants():
     # a rejected step leaves the constants where they were up to the round trip through u,
     # which can move their last digits: only an accepted step in the history counts
