@@ -283,7 +283,9 @@ def fit(tests: TestSet, model: Model | str = "analytic", free: Sequence[str] | N
     model = make_model(model) if isinstance(model, str) else model
     if optimizer not in ("lm", "adam", "lbfgs"):
         raise ValueError(f"unknown optimizer {optimizer!r}; use lm, adam or lbfgs")
-    if max_accepted is not None and (optimizer != "lm" or int(max_accepted) < 1):
+    if max_accepted is not None and (optimizer != "lm" or isinstance(max_accepted, bool)
+                                     or not isinstance(max_accepted, (int, np.integer))
+                                     or max_accepted < 1):
         raise ValueError(f"max_accepted={max_accepted!r}: give a whole number of accepted "
                          "steps, at least 1, with optimizer lm (None: no limit)")
     if jacobian not in ("exact", "broyden", "difference") or (jacobian != "exact"

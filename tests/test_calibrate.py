@@ -332,7 +332,8 @@ def test_max_accepted_stops_the_fit_after_that_many_accepted_steps():
     assert same.params == one.params and same.loss == one.loss
     assert calibrate.fit(tests, "analytic", max_iter=one.iterations + 1,
                          **kw).iterations == one.iterations + 1
-    for bad in (dict(max_accepted=0), dict(max_accepted=1, optimizer="adam")):
+    for bad in (dict(max_accepted=0), dict(max_accepted=1.5),
+                dict(max_accepted=1, optimizer="adam")):
         with pytest.raises(ValueError, match="max_accepted"):
             calibrate.fit(tests, "analytic", max_iter=3, **kw, **bad)
 
