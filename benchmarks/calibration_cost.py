@@ -33,6 +33,16 @@ And, in the same process, the reference forward run of ``solver_benchmark.py`` (
 with each number of runs side by side (``JAXPEN_WORKERS``), the counts alternated ``--repeats``
 times after one compiling call, so that each ratio is measured under the same load.
 
+``--refit-pair C,F``: what a finer working pair does to the demo's answer.  The pair ``C, F``
+cells/R (float32, ``--order``, extrapolated to ``--target``) is fitted from the answer of a
+demo's working stage (``--from``, its output folder), starting from that stage's saved Broyden
+Jacobian scaled row by row to the pair's forces; Broyden updates, re-measured at a rejected
+step, at most ``--max-iter`` iterations (the demo's stopping rule otherwise).  It uses the run
+store of the working directory, so the demo's runs at ``F`` cells/R (its check) are read back::
+
+    .venv/bin/python benchmarks/calibration_cost.py --data calibrate/data/continuum_twin.csv \
+        --target inf --refit-pair 7,10 --order 2 --from out/demo_calibration
+
 ``--compile-cost N1,N2``: what the demo's programs (APIC on the uniform grid, float32) cost to
 compile against a run of each, one program after the other in one thread, with one program per
 velocity and with one per nose (``MPMModel(program_per_nose=True)``, the default).  XLA reads
@@ -126,8 +136,20 @@ def main():
     ap.add_argument("--compile-cost", metavar="N1,N2",
                     help="only the compilation of the demo's programs against a run of each, "
                          "at these cells per radius")
+    ap.add_argument("--refit-pair", metavar="C,F",
+                    help="only a fit of the pair C,F extrapolated to --target at --order from "
+                         "the answer of the demo's working stage in --from")
+    ap.add_argument("--from", dest="from_dir", default=os.path.join("out", "demo_calibration"),
+                    help="--refit-pair: the demo's output folder (default out/demo_calibration)")
+    ap.add_argument("--order", type=float, default=2.0,
+                    help="--refit-pair: the extrapolation's assumed order (default 2, the demo's)")
+    ap.add_argument("--max-iter", type=int, default=6, help="--refit-pair: iterations at most")
     a = ap.parse_args()
     tests = calibrate.load_tests(a.data)
+    if a.refit_pair:
+        return refit_pair(tests, tuple(int(c) for c in a.refit_pair.split(",")),
+                          None if a.target == "inf" else float(a.target), a.order,
+                          a.from_dir, a.max_iter)
     if a.compile_cost:
         return compile_cost(tests, [int(c) for c in a.compile_cost.split(",")])
     if a.workers:
@@ -223,6 +245,50 @@ def truth_chi2(tests, resolutions, overrides=None, target=16.0):
     if orders is not None:
         working = preds[f"{resolutions[0]},{resolutions[1]} to {to}, order 2"]
         _truth_rows(tests, resolutions, runs, working, orders, observed)
+
+
+def refit_pair(tests, pair, target, order, from_dir, max_iter):
+    """The working pair ``pair`` fitted from the answer of the demo's working stage in
+    ``from_dir`` (see the module's docstring); prints the path and the answer."""
+    import glob
+    import json
+    import math
+
+    from calibrate import runstore
+    from calibrate.compilation import CompilationCounter
+    from calibrate.fit import CONVERGED_CHI2
+    from calibrate.stages import mpm_chain
+    stages = sorted(glob.glob(os.path.join(from_dir, "stage*-mpm*-to-*")))
+    if not stages or not os.path.exists(os.path.join(from_dir, "result.json")):
+        raise SystemExit(f"--from {from_dir}: no demo output with an extrapolated working stage "
+                         "there; run make demo first")
+    with open(os.path.join(stages[-1], "fit_state.json")) as fh:
+        state = json.load(fh)
+    with open(os.path.join(from_dir, "result.json")) as fh:
+        answer = json.load(fh)["params"]
+    free = ("n", "A", "alpha")
+    start = {n: answer[n] for n in free}
+    runstore.enable_store()
+    model = mpm_chain(pair, target=math.inf if target is None else target, order=order,
+                      dtype="float32")[-1].model
+    print(f"{model.label} (order {order:g}) from {os.path.basename(stages[-1])}'s answer "
+          + ", ".join(f"{n} {v:.4g}" for n, v in start.items())
+          + f", load average {os.getloadavg()[0]:.2f}", flush=True)
+    t0 = time.perf_counter()
+    with CompilationCounter(None) as counter:
+        fit = calibrate.fit(tests, model, free=free, start=start, base=jaxpen.SandParams(),
+                            jacobian="broyden", initial_jacobian=np.array(state["J"]),
+                            initial_jacobian_residuals=np.array(state["r"]),
+                            refresh_jacobian=True, max_iter=max_iter, chi2_tol=CONVERGED_CHI2,
+                            ftol=1e-3, xtol=1e-3, gtol=1e-6)
+    truth = jaxpen.SandParams()
+    print(f"{fit.iterations} iterations, {time.perf_counter() - t0:.0f} s, loss {fit.loss:.4g} "
+          f"(reduced chi^2 {fit.chi2_reduced:.3g}); {fit.message}")
+    for n in free:
+        print(f"  {n}: {fit.params[n]:.4g} ± {fit.stderr[n]:.2g} (Broyden), "
+              f"{fit.params[n] / float(getattr(truth, n)) - 1:+.1%} from the truth")
+    print(counter.counts().line())
+    print(runstore.active_store().line())
 
 
 def _noise_free_limits(tests):
