@@ -250,28 +250,33 @@ def truth_chi2(tests, resolutions, overrides=None, target=16.0):
 def refit_pair(tests, pair, target, order, from_dir, max_iter):
     """The working pair ``pair`` fitted from the answer of the demo's working stage in
     ``from_dir`` (see the module's docstring); prints the path and the answer."""
-    import glob
     import json
     import math
 
     from calibrate import runstore
     from calibrate.compilation import CompilationCounter
     from calibrate.fit import CONVERGED_CHI2
-    from calibrate.stages import mpm_chain
-    stages = sorted(glob.glob(os.path.join(from_dir, "stage*-mpm*-to-*")))
-    if not stages or not os.path.exists(os.path.join(from_dir, "result.json")):
+    from calibrate.stages import STAGES_FILE, mpm_chain
+    from calibrate.state import STATE_FILE
+    # the chain's own record of its finished stages names the working stage's folder
+    # (``stage<k>-<name>``, as calibrate.stages.fit_stages writes it) and its answer
+    try:
+        with open(os.path.join(from_dir, STAGES_FILE)) as fh:
+            done = json.load(fh)["done"]
+    except (OSError, KeyError, ValueError):
+        done = []
+    if not done or done[-1]["model"]["name"] != "extrapolated":
         raise SystemExit(f"--from {from_dir}: no demo output with an extrapolated working stage "
                          "there; run make demo first")
-    with open(os.path.join(stages[-1], "fit_state.json")) as fh:
+    stage = f"stage{len(done)}-{done[-1]['name']}"
+    with open(os.path.join(from_dir, stage, STATE_FILE)) as fh:
         state = json.load(fh)
-    with open(os.path.join(from_dir, "result.json")) as fh:
-        answer = json.load(fh)["params"]
     free = ("n", "A", "alpha")
-    start = {n: answer[n] for n in free}
+    start = {n: done[-1]["params"][n] for n in free}
     runstore.enable_store()
     model = mpm_chain(pair, target=math.inf if target is None else target, order=order,
                       dtype="float32")[-1].model
-    print(f"{model.label} (order {order:g}) from {os.path.basename(stages[-1])}'s answer "
+    print(f"{model.label} (order {order:g}) from {stage}'s answer "
           + ", ".join(f"{n} {v:.4g}" for n, v in start.items())
           + f", load average {os.getloadavg()[0]:.2f}", flush=True)
     t0 = time.perf_counter()
